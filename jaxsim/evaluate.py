@@ -1,0 +1,529 @@
+"""Batched evaluation: lanes partitioned, padded and sharded, then metrics and reward.
+
+``simulate_metrics`` runs the scoring path of ``simulate`` over any mix of plants.
+Lanes are grouped by chunk class (the chunk must not exceed a lane's delay in
+samples), the group's delay buffer is sized from its largest delay (or from
+``EvalConfig.max_theta``, which fixes it), and the lane count is padded up to one of
+``EvalConfig.lane_buckets``; larger batches run in blocks of the largest bucket.
+So the set of compiled kernels is small and known in advance (``warmup``), and a
+new delay or batch size rarely means a new compile. Padding lanes repeat a real
+lane and are dropped afterwards: lanes never interact, so padding cannot change a
+result. With several local devices each block is split over them (``shard_map``).
+
+``evaluate`` is the columnar entry point mirrored by the CLI.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import metrics as _metrics
+from . import parsing as _parsing
+from . import reward as _reward
+from . import simulate as _sim
+from . import stability as _stability
+from . import tuning as _tuning
+from .config import Criteria, SimConfig
+from .plants import Gains, PlantBatch, RowError, _parse_numbers, gains_from_columns, plants_from_columns
+
+REWARD_VERSION = "pidtune-reward-v1"
+
+INPUT_COLUMNS = ("system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd")
+OPTIONAL_INPUT_COLUMNS = ("prev_iae", "completion", "truncated")
+RESULT_COLUMNS = (
+    "finite", "iae", "overshoot_pct", "sse_pct", "settling_time", "settled", "success",
+    "crossings", "t63", "attenuation_ratio", "oscillation_period", "control_rms",
+    "routh_stable", "phase_margin_deg", "crossover_rad_s", "gain_margin",
+    "delay_margin_s", "reward", "r_stab", "r_perf", "r_iae", "r_gain", "r_fmt", "q",
+    "failure_reason",
+)
+OUTPUT_COLUMNS = INPUT_COLUMNS + RESULT_COLUMNS
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """Everything that fixes an evaluation's numbers and its compiled shapes.
+
+    Attributes:
+      sim: simulation settings (S2).
+      criteria: acceptance criteria and S1 feature settings.
+      dtype: "float64" (default; needs ``jax_enable_x64``) or "float32".
+      lane_buckets: lane counts that kernels are compiled for; a batch is padded to
+        the next bucket, larger batches run in blocks of the largest.
+      max_theta: largest dead time in s to accept; fixes the delay-buffer length, so
+        that ``warmup`` compiles every kernel a server will ever need. None sizes the
+        buffer from each batch (rounded up to a power of two).
+      features: also compute attenuation ratio and oscillation period (needs the
+        trajectory path; off for pure reward scoring).
+      sample_interval: None (full resolution), or a sampling interval in s (a
+        multiple of dt) for the time-domain statistics, e.g. 1.0 to reproduce
+        statistics computed from 1-second curves. Implies the trajectory path.
+      n_grid, n_bisect: phase-margin grid points and bisection steps (S20).
+      shard: split blocks over all local devices.
+    """
+
+    sim: SimConfig = SimConfig()
+    criteria: Criteria = Criteria()
+    dtype: str = "float64"
+    lane_buckets: tuple[int, ...] = (16, 64, 256, 1024, 4096)
+    max_theta: float | None = None
+    features: bool = True
+    sample_interval: float | None = None
+    n_grid: int = 2048
+    n_bisect: int = 64
+    shard: bool = True
+
+    def __post_init__(self) -> None:
+        if self.dtype not in ("float64", "float32"):
+            raise ValueError(f"EvalConfig.dtype must be 'float64' or 'float32', got {self.dtype!r}")
+        if not self.lane_buckets or any(int(b) < 1 for b in self.lane_buckets):
+            raise ValueError(f"EvalConfig.lane_buckets must be positive, got {self.lane_buckets!r}")
+        object.__setattr__(self, "lane_buckets", tuple(sorted(int(b) for b in self.lane_buckets)))
+        if self.max_theta is not None and not (np.isfinite(self.max_theta) and self.max_theta >= 0):
+            raise ValueError(f"EvalConfig.max_theta must be finite and >= 0, got {self.max_theta!r}")
+        if self.sample_interval is not None:
+            stride = self.sample_interval / self.sim.dt
+            if not (stride >= 1 and abs(stride - round(stride)) < 1e-9):
+                raise ValueError(
+                    f"EvalConfig.sample_interval must be a multiple of dt = {self.sim.dt}, "
+                    f"got {self.sample_interval!r}")
+
+    @property
+    def stride(self) -> int:
+        return 1 if self.sample_interval is None else int(round(self.sample_interval / self.sim.dt))
+
+    @property
+    def jnp_dtype(self):
+        if self.dtype == "float64" and not jax.config.jax_enable_x64:
+            raise RuntimeError(
+                "EvalConfig.dtype='float64' needs jax_enable_x64: call "
+                "jax.config.update('jax_enable_x64', True) at program start, or use "
+                "dtype='float32'")
+        return jnp.float64 if self.dtype == "float64" else jnp.float32
+
+
+# --------------------------------------------------------------------------- batching
+
+
+def _bucket(n: int, buckets: Sequence[int]) -> int:
+    for b in buckets:
+        if n <= b:
+            return b
+    return buckets[-1]
+
+
+def _blocks(index: np.ndarray, buckets: Sequence[int]):
+    """Split lane indices into blocks of at most the largest bucket."""
+    step = buckets[-1]
+    for start in range(0, len(index), step):
+        yield index[start:start + step]
+
+
+def _devices(config: EvalConfig):
+    devs = jax.local_devices()
+    return devs if (config.shard and len(devs) > 1) else devs[:1]
+
+
+@functools.lru_cache(maxsize=None)
+def _runner(cfg: _sim.KernelConfig, n_dev: int, record: bool):
+    """A jitted (optionally device-sharded) kernel for one static configuration."""
+    kernel = _sim.trajectory_kernel if record else _sim.score_kernel
+    if n_dev == 1:
+        return jax.jit(lambda c: kernel(c, cfg))
+    mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:n_dev]), ("lanes",))
+    spec = jax.sharding.PartitionSpec("lanes")
+    mapped = jax.shard_map(lambda c: kernel(c, cfg), mesh=mesh, in_specs=spec,
+                           out_specs=spec, check_vma=False)
+    return jax.jit(mapped)
+
+
+def _kernel_configs(lag: np.ndarray, config: EvalConfig):
+    """Group lanes into (KernelConfig, lane indices) by chunk class and buffer size."""
+    chunk = _sim.chunk_class(lag)
+    groups = []
+    for c in sorted(set(chunk.tolist())):
+        idx = np.flatnonzero(chunk == c)
+        if config.max_theta is not None:
+            max_lag = int(_sim.delay_lag(np.array([config.max_theta]), config.sim)[0])
+        else:
+            max_lag = int(lag[idx].max())
+        cfg = _sim.KernelConfig(config.sim, config.criteria, chunk=int(c),
+                                buffer_len=_sim.buffer_length(max_lag, int(c)))
+        groups.append((cfg, idx))
+    return groups
+
+
+def _padded(arrays, idx: np.ndarray, size: int):
+    take = np.concatenate([idx, np.full(size - len(idx), idx[0])])
+    return type(arrays)(*(np.asarray(a)[take] for a in arrays))
+
+
+def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, record: bool, on_block=None):
+    """Run the scoring or trajectory kernel over all lanes; yields (idx, output)."""
+    lag = _sim.delay_lag(plants.theta, config.sim)
+    if config.max_theta is not None and np.any(plants.theta > config.max_theta):
+        bad = int(np.flatnonzero(plants.theta > config.max_theta)[0])
+        raise ValueError(f"theta = {plants.theta[bad]!r} at lane {bad} exceeds "
+                         f"EvalConfig.max_theta = {config.max_theta!r}")
+    n_dev = len(_devices(config))
+    dtype = config.jnp_dtype
+    for cfg, group in _kernel_configs(lag, config):
+        for idx in _blocks(group, config.lane_buckets):
+            size = _bucket(len(idx), config.lane_buckets)
+            size = -(-size // n_dev) * n_dev
+            coeffs = _sim.lane_coeffs(_padded(plants, idx, size), _padded(gains, idx, size),
+                                      config.sim, dtype)
+            out = _runner(cfg, n_dev, record)(coeffs)
+            yield idx, jax.tree.map(lambda a: np.asarray(a)[: len(idx)], out)
+            if on_block is not None:
+                on_block(len(idx))
+
+
+def _empty_metrics(n: int) -> _metrics.ResponseMetrics:
+    nan = np.full(n, np.nan)
+    return _metrics.ResponseMetrics(
+        finite=np.zeros(n, bool), iae=nan.copy(), overshoot_pct=nan.copy(),
+        sse_pct=nan.copy(), settling_time=nan.copy(), settled=np.zeros(n, bool),
+        crossings=np.zeros(n, np.int64), t63=nan.copy(), attenuation_ratio=nan.copy(),
+        oscillation_period=nan.copy(), control_rms=nan.copy(), y_max=nan.copy(),
+        y_min=nan.copy(), y_final=nan.copy())
+
+
+def _scatter(dst: _metrics.ResponseMetrics, idx, src: _metrics.ResponseMetrics):
+    for name in dst._fields:
+        getattr(dst, name)[idx] = getattr(src, name)
+
+
+def simulate_metrics(plants: PlantBatch, gains: Gains, config: EvalConfig = EvalConfig(),
+                     *, on_block=None) -> _metrics.ResponseMetrics:
+    """S1 metrics of every lane (NumPy in, NumPy out).
+
+    Uses the scoring path unless ``config.features`` or ``config.sample_interval``
+    ask for trajectory-based quantities; then trajectories are produced in blocks
+    and reduced at once, so memory stays bounded by one block.
+    """
+    plants = PlantBatch(*(np.asarray(a, np.float64) for a in plants))
+    gains = Gains(*(np.asarray(a, np.float64) for a in gains))
+    n = plants.k.shape[0]
+    out = _empty_metrics(n)
+    if n == 0:
+        return out
+    need_traj = config.features or config.stride > 1
+    for idx, res in _run_lanes(plants, gains, config, record=need_traj, on_block=on_block):
+        if need_traj:
+            m = _metrics.from_trajectory(res.y, res.u, res.e, res.finite, plants.theta[idx],
+                                         config.sim, config.criteria, stride=config.stride)
+        else:
+            m = _metrics.finalize(res.acc, res.final, plants.theta[idx], config.sim,
+                                  config.criteria)
+        _scatter(out, idx, m)
+    return out
+
+
+def simulate_trajectories_arrays(plants: PlantBatch, gains: Gains, config: EvalConfig = EvalConfig(),
+                                 decimate: int = 1):
+    """Sampled y, u, e [lanes, M] and finite [lanes] (NumPy), every ``decimate``-th sample."""
+    if decimate < 1:
+        raise ValueError(f"decimate must be >= 1, got {decimate!r}")
+    plants = PlantBatch(*(np.asarray(a, np.float64) for a in plants))
+    gains = Gains(*(np.asarray(a, np.float64) for a in gains))
+    n = plants.k.shape[0]
+    m = len(range(0, config.sim.n_samples, decimate))
+    y, u, e = (np.full((n, m), np.nan) for _ in range(3))
+    finite = np.zeros(n, bool)
+    for idx, res in _run_lanes(plants, gains, config, record=True):
+        y[idx], u[idx], e[idx] = (np.asarray(a)[:, ::decimate] for a in (res.y, res.u, res.e))
+        finite[idx] = res.finite
+    time = np.arange(config.sim.n_samples)[::decimate] * config.sim.dt
+    return time, y, u, e, finite
+
+
+# --------------------------------------------------------------------------- stability
+
+
+@functools.lru_cache(maxsize=None)
+def _stability_fn(n_grid: int, n_bisect: int):
+    def fn(k, tau1, tau2, theta, kp, ki, kd):
+        routh = _stability.routh_hurwitz_stable(k, tau1, tau2, theta, kp, ki, kd)
+        marg = _stability.margins(k, tau1, tau2, theta, kp, ki, kd, n_grid=n_grid,
+                                  n_bisect=n_bisect)
+        return routh, marg
+    return jax.jit(fn)
+
+
+def stability_checks(plants: PlantBatch, gains: Gains, config: EvalConfig = EvalConfig()):
+    """Routh verdict and exact-delay margins per lane, padded to the lane buckets."""
+    n = plants.k.shape[0]
+    routh = np.zeros(n, bool)
+    fields = {name: np.full(n, np.nan) for name in _stability.Margins._fields}
+    fields["has_crossover"] = np.zeros(n, bool)
+    fn = _stability_fn(config.n_grid, config.n_bisect)
+    dtype = config.jnp_dtype
+    for idx in _blocks(np.arange(n), config.lane_buckets):
+        size = _bucket(len(idx), config.lane_buckets)
+        args = [jnp.asarray(a, dtype) for a in (*_padded(plants, idx, size), *_padded(gains, idx, size))]
+        r, marg = fn(*args)
+        routh[idx] = np.asarray(r)[: len(idx)]
+        for name in marg._fields:
+            fields[name][idx] = np.asarray(getattr(marg, name))[: len(idx)]
+    return routh, _stability.Margins(**fields)
+
+
+# --------------------------------------------------------------------------- evaluate
+
+
+def _column(values, n: int, name: str, default):
+    if values is None:
+        return np.full(n, default, dtype=object)
+    arr = np.asarray(values, dtype=object).reshape(-1)
+    if arr.shape[0] != n:
+        raise ValueError(f"column {name!r} has {arr.shape[0]} values, expected {n}")
+    return arr
+
+
+def _as_bool(v) -> bool:
+    if v is None or (isinstance(v, float) and np.isnan(v)):
+        return False
+    if isinstance(v, str):
+        s = v.strip().lower()
+        if s in ("", "0", "false", "no", "n", "f"):
+            return False
+        if s in ("1", "true", "yes", "y", "t"):
+            return True
+        raise ValueError(f"not a boolean: {v!r}")
+    return bool(v)
+
+
+def _has_text(v) -> bool:
+    return isinstance(v, str)
+
+
+def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, completion=None,
+             trajectories: bool = False, *, truncated=None, config: EvalConfig = EvalConfig(),
+             errors: str = "raise", progress=None) -> dict[str, np.ndarray]:
+    """Simulate, check and score PID candidates given as columns; returns columns.
+
+    Args:
+      system: "fopdt" / "sopdt" per row. k: process gain. t: FOPDT time constant [s]
+        (unused on SOPDT rows). tau1, tau2: SOPDT time constants [s] (unused on FOPDT
+        rows). theta: dead time [s]. kp, ki [1/s], kd [s]: candidate gains (ideal
+        parallel PID, S7), unused on rows with a completion.
+      prev_iae: IAE of the controller being replaced (S28); NaN/None gives R_iae = 0.
+      completion: raw model text per row (None for rows scored from kp/ki/kd); it is
+        parsed with :func:`jaxsim.parse_completion` and the parsed gains are scored.
+      trajectories: also return "time" [N] and "y", "u", "e" [rows, N].
+      truncated: per row, the completion hit the generation limit (R_fmt = 0).
+      config: :class:`EvalConfig`.
+      errors: "raise" (default) raises ValueError naming the first bad row and
+        column; "mark" scores every good row and puts "invalid_input: ..." into the
+        bad rows' failure_reason, with NaN results.
+      progress: optional callable receiving the number of lanes finished per block.
+
+    Returns:
+      dict with the keys of OUTPUT_COLUMNS (plus "prev_iae", "completion",
+      "truncated" when given, right after the inputs), NumPy arrays of length rows.
+    """
+    if errors not in ("raise", "mark"):
+        raise ValueError(f"errors must be 'raise' or 'mark', got {errors!r}")
+    system_col = np.asarray(system, dtype=object).reshape(-1)
+    n = system_col.shape[0]
+    plants, sopdt, row_errors = plants_from_columns(system_col, k, t, tau1, tau2, theta)
+    gains = gains_from_columns(kp, ki, kd, n, row_errors)
+    prev = _numbers("prev_iae", prev_iae, n, row_errors)
+    texts = _column(completion, n, "completion", None)
+    trunc_raw = _column(truncated, n, "truncated", False)
+    trunc = np.zeros(n, bool)
+    for i, v in enumerate(trunc_raw):
+        try:
+            trunc[i] = _as_bool(v)
+        except ValueError as exc:
+            row_errors.append(RowError(i, "truncated", str(exc)))
+    row_errors.sort(key=lambda e: e.row)
+    if row_errors and errors == "raise":
+        raise ValueError(str(row_errors[0]))
+    bad = np.zeros(n, bool)
+    for err in row_errors:
+        bad[err.row] = True
+
+    # Candidates: parsed completions replace kp/ki/kd on their rows.
+    parsed = np.ones(n, bool)
+    r_fmt = np.ones(n)  # a numeric triplet is canonical by construction
+    cand = Gains(*(np.array(a, np.float64) for a in gains))
+    for i in np.flatnonzero(np.array([_has_text(v) for v in texts])):
+        p = _parsing.parse_completion(texts[i], truncated=bool(trunc[i]))
+        parsed[i], r_fmt[i] = p.parsed, p.r_fmt
+        cand.kp[i], cand.ki[i], cand.kd[i] = p.kp, p.ki, p.kd
+    # Non-text completions (None/NaN) fall back to the numeric gains.
+
+    good = ~bad
+    sim_rows = np.flatnonzero(good & parsed)
+    m = _empty_metrics(n)
+    sub = lambda tup, rows: type(tup)(*(np.asarray(a)[rows] for a in tup))
+    if len(sim_rows):
+        _scatter(m, sim_rows, simulate_metrics(sub(plants, sim_rows), sub(cand, sim_rows),
+                                               config, on_block=progress))
+    routh = np.zeros(n, bool)
+    marg = _stability.Margins(*(np.full(n, np.nan) for _ in range(5)), np.zeros(n, bool))
+    if len(sim_rows):
+        r_sub, m_sub = stability_checks(sub(plants, sim_rows), sub(cand, sim_rows), config)
+        routh[sim_rows] = r_sub
+        for name in marg._fields:
+            getattr(marg, name)[sim_rows] = getattr(m_sub, name)
+
+    # Gain reference: rounded balanced IMC of each (valid) process.
+    refs = [np.full(n, np.nan) for _ in range(3)]
+    good_rows = np.flatnonzero(good)
+    if len(good_rows):
+        kinds = np.where(sopdt[good_rows], "sopdt", "fopdt")
+        t_col = np.where(sopdt[good_rows], np.nan, plants.tau1[good_rows])
+        ref = _tuning.imc_gains(kinds, plants.k[good_rows], t_col,
+                                np.where(sopdt[good_rows], plants.tau1[good_rows], np.nan),
+                                np.where(sopdt[good_rows], plants.tau2[good_rows], np.nan),
+                                plants.theta[good_rows], style="balanced", round_sig=6)
+        for r_arr, v in zip(refs, ref):
+            r_arr[good_rows] = v
+    tc = plants.tau1 + plants.tau2
+    dtype = config.jnp_dtype
+    f = lambda a: jnp.asarray(np.asarray(a, np.float64), dtype)
+    inputs = _reward.RewardInputs(
+        parsed=jnp.asarray(parsed), r_fmt=f(r_fmt), kp=f(cand.kp), ki=f(cand.ki), kd=f(cand.kd),
+        k=f(plants.k), tc=f(tc), theta=f(plants.theta), finite=jnp.asarray(m.finite),
+        settled=jnp.asarray(m.settled), overshoot_pct=f(m.overshoot_pct), sse_pct=f(m.sse_pct),
+        settling_time=f(m.settling_time), iae=f(m.iae), prev_iae=f(prev),
+        routh_stable=jnp.asarray(routh), phase_margin_deg=f(marg.phase_margin_deg),
+        kp_ref=f(refs[0]), ki_ref=f(refs[1]), kd_ref=f(refs[2]),
+        sim_time=f(np.full(n, config.sim.sim_time)))
+    rb = _bucketed(lambda x: _reward.score(x, config.criteria), inputs, n, config.lane_buckets)
+    reasons = np.array([_reward.FAILURE_REASONS[int(c)] for c in rb.failure_code], dtype=object)
+    for err in row_errors:
+        reasons[err.row] = f"invalid_input: {err}"
+
+    def nan_bad(a):
+        a = np.asarray(a, np.float64).copy()
+        a[bad] = np.nan
+        return a
+
+    out: dict[str, np.ndarray] = {
+        "system": system_col, "k": _echo(k, n), "t": _echo(t, n), "tau1": _echo(tau1, n),
+        "tau2": _echo(tau2, n), "theta": _echo(theta, n), "kp": _echo(kp, n),
+        "ki": _echo(ki, n), "kd": _echo(kd, n),
+    }
+    if prev_iae is not None:
+        out["prev_iae"] = _echo(prev_iae, n)
+    if completion is not None:
+        out["completion"] = texts
+    if truncated is not None:
+        out["truncated"] = trunc
+    success = np.asarray(rb.success, bool) & good & parsed
+    out.update({
+        "finite": m.finite, "iae": m.iae, "overshoot_pct": m.overshoot_pct,
+        "sse_pct": m.sse_pct, "settling_time": m.settling_time, "settled": m.settled,
+        "success": success, "crossings": m.crossings, "t63": m.t63,
+        "attenuation_ratio": m.attenuation_ratio, "oscillation_period": m.oscillation_period,
+        "control_rms": m.control_rms, "routh_stable": routh,
+        "phase_margin_deg": marg.phase_margin_deg, "crossover_rad_s": marg.crossover_rad_s,
+        "gain_margin": marg.gain_margin, "delay_margin_s": marg.delay_margin_s,
+        "reward": nan_bad(rb.reward), "r_stab": nan_bad(rb.r_stab), "r_perf": nan_bad(rb.r_perf),
+        "r_iae": nan_bad(rb.r_iae), "r_gain": nan_bad(rb.r_gain), "r_fmt": nan_bad(rb.r_fmt),
+        "q": nan_bad(rb.q), "failure_reason": reasons,
+    })
+    if trajectories:
+        m_samples = config.sim.n_samples
+        out["time"] = np.arange(m_samples) * config.sim.dt
+        for name in ("y", "u", "e"):
+            out[name] = np.full((n, m_samples), np.nan)
+        if len(sim_rows):
+            _, y, u, e, _ = simulate_trajectories_arrays(sub(plants, sim_rows), sub(cand, sim_rows), config)
+            out["y"][sim_rows], out["u"][sim_rows], out["e"][sim_rows] = y, u, e
+    return out
+
+
+def _numbers(name: str, values, n: int, errors: list[RowError]) -> np.ndarray:
+    if values is None:
+        return np.full(n, np.nan)
+    arr = np.asarray(values, dtype=object).reshape(-1)
+    if arr.shape[0] != n:
+        raise ValueError(f"column {name!r} has {arr.shape[0]} values, expected {n}")
+    return _parse_numbers(name, arr, n, errors)
+
+
+def _bucketed(fn, tree, n: int, buckets: Sequence[int]):
+    """Apply a jitted ``fn`` to a pytree of [n] arrays in lane-bucket-sized blocks."""
+    leaves, treedef = jax.tree.flatten(tree)
+    outs = []
+    for idx in _blocks(np.arange(n), buckets):
+        size = _bucket(len(idx), buckets)
+        take = np.concatenate([idx, np.full(size - len(idx), idx[0])])
+        res = fn(jax.tree.unflatten(treedef, [jnp.asarray(l)[take] for l in leaves]))
+        outs.append(jax.tree.map(lambda a: np.asarray(a)[: len(idx)], res))
+    if not outs:
+        res = fn(tree)
+        return jax.tree.map(np.asarray, res)
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
+
+
+def _echo(values, n: int) -> np.ndarray:
+    if values is None:
+        return np.full(n, np.nan)
+    arr = np.asarray(values).reshape(-1)
+    if arr.dtype == object:
+        try:
+            return np.array([np.nan if v is None or (isinstance(v, str) and not v.strip())
+                             else float(v) for v in arr])
+        except (TypeError, ValueError):
+            return arr
+    return arr
+
+
+def warmup(config: EvalConfig = EvalConfig()) -> None:
+    """Compile every kernel ``evaluate`` can need under ``config`` (server start-up).
+
+    With ``config.max_theta`` set the delay buffer is fixed, so afterwards no call
+    with theta <= max_theta compiles again, whatever its batch size and delays.
+    """
+    if config.max_theta is None:
+        raise ValueError("warmup needs EvalConfig.max_theta (it fixes the delay buffer)")
+    dt = config.sim.dt
+    max_lag = int(_sim.delay_lag(np.array([config.max_theta]), config.sim)[0])
+    lags = sorted({c for c in _sim.CHUNK_CLASSES if c <= max(max_lag, 1)})
+    for count in config.lane_buckets:
+        for lag in lags:
+            theta = np.full(count, min(config.max_theta, lag * dt))
+            ones = np.ones(count)
+            evaluate(np.full(count, "sopdt"), ones, ones, ones * 10.0, ones * 5.0, theta,
+                     ones, ones * 0.01, ones, prev_iae=ones * 100.0, config=config)
+
+
+class TrajectoryResult(NamedTuple):
+    """Sampled closed-loop signals of ``simulate_trajectories`` (NumPy)."""
+
+    time: np.ndarray  # [M], s
+    y: np.ndarray  # [rows, M], output
+    u: np.ndarray  # [rows, M], control
+    e: np.ndarray  # [rows, M], error r - y
+    finite: np.ndarray  # [rows], bool
+
+
+def simulate_trajectories(system, k, t, tau1, tau2, theta, kp, ki, kd, *,
+                          config: SimConfig | EvalConfig = SimConfig(),
+                          decimate: int = 1) -> TrajectoryResult:
+    """Closed-loop step responses for columns (same inputs as :func:`evaluate`).
+
+    Invalid rows raise ValueError naming the row and column. ``decimate`` keeps every
+    k-th sample (the first and the step structure are unchanged).
+    """
+    cfg = config if isinstance(config, EvalConfig) else EvalConfig(sim=config)
+    system_col = np.asarray(system, dtype=object).reshape(-1)
+    n = system_col.shape[0]
+    plants, _, errs = plants_from_columns(system_col, k, t, tau1, tau2, theta)
+    gains = gains_from_columns(kp, ki, kd, n, errs)
+    if errs:
+        raise ValueError(str(sorted(errs, key=lambda e: e.row)[0]))
+    return TrajectoryResult(*simulate_trajectories_arrays(plants, gains, cfg, decimate))

@@ -1,0 +1,150 @@
+"""Process models of eq. 6: FOPDT K e^{-θs}/(Ts+1) and SOPDT K e^{-θs}/((τ1 s+1)(τ2 s+1)).
+
+One representation covers both: a plant with ``tau2 == 0`` is FOPDT with
+``tau1 = T``. Columnar inputs (the CSV/``evaluate`` shape: ``system``, ``k``,
+``t``, ``tau1``, ``tau2``, ``theta``) are converted here, with validation that
+names the row and the column of every bad value.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+SYSTEMS = ("fopdt", "sopdt")
+
+
+class PlantBatch(NamedTuple):
+    """FOPDT/SOPDT plants; ``tau2 == 0`` means FOPDT (then ``tau1`` is T)."""
+
+    k: np.ndarray  # [batch], process gain [-], finite and > 0
+    tau1: np.ndarray  # [batch], s, > 0 (T for FOPDT)
+    tau2: np.ndarray  # [batch], s, >= 0 (0 for FOPDT)
+    theta: np.ndarray  # [batch], dead time in s, >= 0
+
+
+class Gains(NamedTuple):
+    """Ideal parallel PID gains of S7: u = Kp e + Ki ∫e dt + Kd de/dt."""
+
+    kp: np.ndarray  # [batch], [-]
+    ki: np.ndarray  # [batch], 1/s
+    kd: np.ndarray  # [batch], s
+
+
+class RowError(NamedTuple):
+    row: int
+    column: str
+    message: str
+
+    def __str__(self) -> str:
+        return f"row {self.row}: column {self.column!r}: {self.message}"
+
+
+def characteristic_time(plants: PlantBatch) -> np.ndarray:
+    """T_c = T for FOPDT and τ1 + τ2 for SOPDT (S5.5, S20)."""
+    return plants.tau1 + plants.tau2
+
+
+def plants_from_columns(system, k, t, tau1, tau2, theta):
+    """Columnar process description -> (PlantBatch, is_sopdt, list[RowError]).
+
+    Rows with errors get NaN parameters; the caller decides whether to raise or to
+    report them per row. ``t`` is read for FOPDT rows, ``tau1``/``tau2`` for SOPDT
+    rows; the unused columns may hold anything (NaN, empty).
+    """
+    system = np.asarray(system, dtype=object).reshape(-1)
+    n = system.shape[0]
+    raw = {name: np.asarray(v, dtype=object).reshape(-1) if v is not None else None
+           for name, v in (("k", k), ("t", t), ("tau1", tau1), ("tau2", tau2), ("theta", theta))}
+    for name, arr in raw.items():
+        if arr is not None and arr.shape[0] != n:
+            raise ValueError(f"column {name!r} has {arr.shape[0]} values, expected {n} (the length of 'system')")
+    errors: list[RowError] = []
+    kind = np.array([str(s).strip().lower() for s in system], dtype=object)
+    sopdt = kind == "sopdt"
+    values = {name: _parse_numbers(name, arr, n, errors) for name, arr in raw.items()}
+
+    def need(name: str, row: int, value: float, positive: bool) -> bool:
+        if np.isnan(value) and (raw[name] is None or _is_blank(raw[name][row])):
+            errors.append(RowError(row, name, "missing value"))
+            return False
+        if not np.isfinite(value):
+            errors.append(RowError(row, name, f"must be finite, got {value!r}"))
+            return False
+        if positive and not value > 0:
+            errors.append(RowError(row, name, f"must be > 0, got {value!r}"))
+            return False
+        if not positive and value < 0:
+            errors.append(RowError(row, name, f"must be >= 0, got {value!r}"))
+            return False
+        return True
+
+    bad = np.zeros(n, dtype=bool)
+    non_numeric_rows = {(e.row, e.column) for e in errors}
+    for row in range(n):
+        if kind[row] not in SYSTEMS:
+            errors.append(RowError(row, "system", f"must be 'fopdt' or 'sopdt', got {system[row]!r}"))
+            bad[row] = True
+            continue
+        cols = [("k", True), ("theta", False)]
+        cols += [("tau1", True), ("tau2", True)] if sopdt[row] else [("t", True)]
+        for name, positive in cols:
+            if (row, name) in non_numeric_rows:
+                bad[row] = True
+                continue
+            if not need(name, row, values[name][row], positive):
+                bad[row] = True
+    nan = np.full(n, np.nan)
+    tau1_v = np.where(sopdt, values["tau1"], values["t"])
+    tau2_v = np.where(sopdt, values["tau2"], 0.0)
+    plants = PlantBatch(
+        k=np.where(bad, nan, values["k"]),
+        tau1=np.where(bad, nan, tau1_v),
+        tau2=np.where(bad, nan, tau2_v),
+        theta=np.where(bad, nan, values["theta"]),
+    )
+    errors.sort(key=lambda e: e.row)
+    return plants, sopdt, errors
+
+
+def _is_blank(v) -> bool:
+    if v is None:
+        return True
+    if isinstance(v, str):
+        return not v.strip()
+    try:
+        return bool(np.isnan(float(v)))
+    except (TypeError, ValueError):
+        return False
+
+
+def _parse_numbers(name: str, arr, n: int, errors: list[RowError]) -> np.ndarray:
+    """Object column -> float64; non-numeric entries are reported and become NaN."""
+    out = np.full(n, np.nan)
+    if arr is None:
+        return out
+    for i, v in enumerate(arr):
+        if _is_blank(v):
+            continue
+        try:
+            out[i] = float(v)
+        except (TypeError, ValueError):
+            errors.append(RowError(i, name, f"not a number: {v!r}"))
+    return out
+
+
+def gains_from_columns(kp, ki, kd, n: int, errors: list[RowError] | None = None) -> Gains:
+    """Columnar gains -> Gains (float64). Non-numeric entries are reported as errors.
+
+    Non-finite and negative gains are *not* input errors: they are candidates the
+    reward scores (sign rule, divergence), so they pass through unchanged.
+    """
+    errs: list[RowError] = [] if errors is None else errors
+    cols = []
+    for name, v in (("kp", kp), ("ki", ki), ("kd", kd)):
+        arr = np.asarray(v, dtype=object).reshape(-1) if v is not None else None
+        if arr is not None and arr.shape[0] != n:
+            raise ValueError(f"column {name!r} has {arr.shape[0]} values, expected {n}")
+        cols.append(_parse_numbers(name, arr, n, errs))
+    return Gains(*cols)

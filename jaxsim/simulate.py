@@ -1,0 +1,357 @@
+"""Batched Euler simulation of the PID loop of S2, as one ``lax.scan`` over time.
+
+The loop (S2, eq. S5-S8), for n = 1..N-1 with dt = sim_time / (N-1)::
+
+    x      = (n-1) - θ/dt                  fractional index into the control history
+    u_d[n] = 0                                           if x < 0
+           = (1-f) u[floor x] + f u[min(floor x + 1, n-1)]  otherwise, f = x - floor x
+    FOPDT:  y[n] = y[n-1] + dt/T (K u_d - y[n-1])
+    SOPDT:  x1 += dt/τ1 (K u_d - x1);  x2 += dt/τ2 (x1 - x2);  y[n] = x2
+    e[n] = r - y[n];  I += e[n] dt;  u[n] = Kp e[n] + Ki I + Kd (e[n] - e[n-1]) / dt
+
+with e[0] = r, u[0] = Kp r. A lane is invalid from the first n at which y or u is
+non-finite or |y| exceeds the bound; its samples are then frozen at step n-1.
+
+Design (why it is fast). Write L = ceil(θ/dt) and f = L - θ/dt; for every n the
+delayed input is u_d[n] = (1-f) u[n-1-L] + f u[n-L] (zero while n-1 < L). So the
+delay is a constant integer lag plus a constant interpolation weight per lane. The
+scan advances ``chunk`` steps per iteration, with chunk <= max(L, 1): every delayed
+sample a chunk needs was written by an earlier chunk, so one gather reads them all
+and one contiguous slice writes the chunk's controls back into a ring buffer (the
+scan state; ``buffer_len`` > L, a multiple of ``chunk``). Inside the chunk the
+steps are unrolled straight-line elementwise code with precomputed coefficients
+(dt/τ, Kd/dt), which XLA fuses. Lanes are partitioned by chunk class and delay
+bucket by the caller (see ``evaluate``), so a new delay rarely means a new compile.
+
+The same ``step`` function serves both paths: ``score`` accumulates the S1
+quantities inside the scan (no [lanes, N] array), ``trajectory`` stacks y, u, e.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .config import Criteria, SimConfig
+from .plants import Gains, PlantBatch
+
+CHUNK_CLASSES = (1, 2, 4, 8)
+
+
+@dataclasses.dataclass(frozen=True)
+class KernelConfig:
+    """Static shape of one compiled kernel: part of the jit cache key."""
+
+    sim: SimConfig
+    criteria: Criteria
+    chunk: int  # steps per scan iteration, <= max(L, 1) of every lane
+    buffer_len: int  # ring buffer length, > max L, multiple of chunk
+
+    def __post_init__(self) -> None:
+        if self.chunk < 1 or self.buffer_len % self.chunk:
+            raise ValueError(f"buffer_len {self.buffer_len} must be a multiple of chunk {self.chunk}")
+
+
+class LaneCoeffs(NamedTuple):
+    """Per-lane constants of the step (precomputed on the host in float64)."""
+
+    k: jax.Array  # [lanes], process gain
+    a1: jax.Array  # [lanes], dt/τ1 (dt/T for FOPDT)
+    a2: jax.Array  # [lanes], dt/τ2 (unused for FOPDT)
+    sopdt: jax.Array  # [lanes], bool
+    w0: jax.Array  # [lanes], 1 - f, weight of u[n-1-L]
+    w1: jax.Array  # [lanes], f, weight of u[n-L]
+    lag: jax.Array  # [lanes], int32 L = ceil(θ/dt)
+    kp: jax.Array  # [lanes]
+    ki: jax.Array  # [lanes], 1/s
+    kd_dt: jax.Array  # [lanes], Kd/dt
+    k_theta: jax.Array  # [lanes], int32: first sample index k with k dt >= θ
+
+
+class LoopState(NamedTuple):
+    """Plant and controller state after the last sample (y, e, u frozen once invalid)."""
+
+    x1: jax.Array  # [lanes], first lag state (equals y for FOPDT)
+    y: jax.Array  # [lanes], output
+    integral: jax.Array  # [lanes], ∫e dt
+    e: jax.Array  # [lanes], last error
+    u: jax.Array  # [lanes], last control
+    alive: jax.Array  # [lanes], bool: still valid
+
+
+class Accumulators(NamedTuple):
+    """Running S1 statistics, updated once per chunk inside the scan."""
+
+    abs_e: jax.Array  # [lanes], Σ|e|
+    y_max: jax.Array  # [lanes]
+    y_min: jax.Array  # [lanes]
+    tail: jax.Array  # [lanes], Σ y over the last min(tail_samples, N) samples
+    u_sq: jax.Array  # [lanes], Σ u²
+    last_outside: jax.Array  # [lanes], int32 index of the last sample outside the band (-1: none)
+    crossings: jax.Array  # [lanes], int32 significant setpoint crossings (S2 of S1)
+    last_sign: jax.Array  # [lanes], sign of the last significant deviation (0: none yet)
+    t63_index: jax.Array  # [lanes], int32 first k >= k_theta with y >= 0.632 r (-1: none)
+
+
+class ChunkSamples(NamedTuple):
+    """The samples of one chunk, [chunk, lanes] each (frozen values after invalidity)."""
+
+    y: jax.Array
+    e: jax.Array
+    u: jax.Array
+
+
+class ScoreOutput(NamedTuple):
+    """Scan results of the scoring path (raw sums; see metrics.finalize)."""
+
+    acc: Accumulators
+    final: LoopState
+
+
+def step(c: LaneCoeffs, x1, y, integral, y_prev, ud, sim: SimConfig):
+    """One Euler step of plant and PID (S2, S7, S8) given the delayed control ``ud``.
+
+    FOPDT lanes keep x1 == y; SOPDT lanes advance the first lag, then the second with
+    the updated first-lag state. Returns (x1, y, integral, u). Pure and elementwise.
+    """
+    dtype = y.dtype
+    r = jnp.asarray(sim.setpoint, dtype)
+    x1 = x1 + c.a1 * (c.k * ud - x1)
+    y_new = jnp.where(c.sopdt, y + c.a2 * (x1 - y), x1)
+    e = r - y_new
+    integral = integral + e * jnp.asarray(sim.dt, dtype)
+    u = c.kp * e + c.ki * integral + c.kd_dt * (e - (r - y_prev))
+    return x1, y_new, integral, u
+
+
+def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype) -> LaneCoeffs:
+    """Host-side precomputation in float64 (reciprocals, lag, weights), then cast."""
+    dt = sim.dt
+    theta = np.asarray(plants.theta, np.float64)
+    delay = theta / dt
+    lag = np.ceil(delay)
+    frac = lag - delay  # weight of u[n-L]; 0 for an integer delay
+    tau2 = np.asarray(plants.tau2, np.float64)
+    sopdt = tau2 > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a1 = dt / np.asarray(plants.tau1, np.float64)
+        a2 = np.where(sopdt, dt / np.where(sopdt, tau2, 1.0), 0.0)
+        kd_dt = np.asarray(gains.kd, np.float64) / dt
+    # First sample k with k*dt >= θ, with the same float products as t_k = k dt.
+    k_theta = np.where(np.isfinite(lag), lag, 0.0)
+    k_theta = np.where((k_theta - 1) * dt >= theta, k_theta - 1, k_theta)
+    k_theta = np.where(k_theta * dt >= theta, k_theta, k_theta + 1)
+    f = lambda a: jnp.asarray(np.asarray(a, np.float64), dtype)
+    i32 = lambda a: jnp.asarray(np.where(np.isfinite(a), a, 0), jnp.int32)
+    return LaneCoeffs(
+        k=f(plants.k), a1=f(a1), a2=f(a2), sopdt=jnp.asarray(sopdt),
+        w0=f(1.0 - frac), w1=f(frac), lag=i32(lag),
+        kp=f(gains.kp), ki=f(gains.ki), kd_dt=f(kd_dt), k_theta=i32(k_theta),
+    )
+
+
+def chunk_step(c: LaneCoeffs, s: LoopState, ud, sim: SimConfig):
+    """Advance the loop over one chunk given its delayed inputs ``ud`` [length, lanes].
+
+    The steps are unrolled straight-line code over a small state (x1, y, ∫e), which
+    XLA fuses. Validity is decided afterwards for the whole chunk: a lane whose y or
+    u first fails at step j keeps the samples of step j-1 from then on, exactly as a
+    per-step check would, because no later value of a dead lane is ever used.
+    Returns the new state and the chunk's samples (the one step function of both the
+    scoring and the trajectory path).
+    """
+    length = ud.shape[0]
+    x1, y, integral, y_prev = s.x1, s.y, s.integral, s.y
+    ys, us = [], []
+    for j in range(length):
+        x1, y, integral, u = step(c, x1, y, integral, y_prev, ud[j], sim)
+        y_prev = y
+        ys.append(y)
+        us.append(u)
+    y_all, u_all = jnp.stack(ys), jnp.stack(us)
+    # |y| <= bound is False for NaN; |u| < inf is False for NaN and ±inf.
+    ok = (jnp.abs(y_all) <= sim.y_bound) & (jnp.abs(u_all) < jnp.inf)
+    j_idx = jnp.arange(length, dtype=jnp.int32)[:, None]
+    first_bad = jnp.min(jnp.where(ok, length, j_idx), axis=0)
+    first_bad = jnp.where(s.alive, first_bad, 0)
+    alive = j_idx < first_bad
+
+    def frozen(series, before):
+        at_last = jnp.sum(jnp.where(j_idx == first_bad - 1, series, 0), axis=0)
+        return jnp.where(alive, series, jnp.where(first_bad > 0, at_last, before))
+
+    r = jnp.asarray(sim.setpoint, s.y.dtype)
+    y_eff = frozen(y_all, s.y)
+    samples = ChunkSamples(y_eff, r - y_eff, frozen(u_all, s.u))
+    still = first_bad == length
+    state = LoopState(
+        x1=jnp.where(still, x1, s.x1), y=samples.y[-1],
+        integral=jnp.where(still, integral, s.integral),
+        e=samples.e[-1], u=samples.u[-1], alive=still)
+    return state, samples
+
+
+def _accumulate(a: Accumulators, smp: ChunkSamples, n, c: LaneCoeffs, cfg: KernelConfig) -> Accumulators:
+    """Fold one chunk of samples (sample indices ``n`` [length, 1]) into the S1 sums."""
+    sim, crit = cfg.sim, cfg.criteria
+    y, e, u = smp
+    dtype = y.dtype
+    r = jnp.asarray(sim.setpoint, dtype)
+    dev = y - r
+    outside = jnp.abs(dev) > crit.band * sim.setpoint_scale
+    sign = jnp.where(outside, jnp.where(dev > 0, 1, -1), 0).astype(jnp.int32)
+    seen = a.last_sign.astype(jnp.int32)
+    crossings = a.crossings
+    for j in range(y.shape[0]):
+        crossings = crossings + ((sign[j] != 0) & (seen != 0) & (sign[j] != seen)).astype(jnp.int32)
+        seen = jnp.where(sign[j] != 0, sign[j], seen)
+    in_tail = n >= sim.n_samples - min(crit.tail_samples, sim.n_samples)
+    reached = (n >= c.k_theta) & (y >= crit.t63_level * sim.setpoint)
+    big = jnp.iinfo(jnp.int32).max
+    first_reached = jnp.min(jnp.where(reached, n, big), axis=0)
+    return Accumulators(
+        abs_e=a.abs_e + jnp.sum(jnp.abs(e), axis=0),
+        y_max=jnp.maximum(a.y_max, jnp.max(y, axis=0)),
+        y_min=jnp.minimum(a.y_min, jnp.min(y, axis=0)),
+        tail=a.tail + jnp.sum(jnp.where(in_tail, y, jnp.zeros_like(y)), axis=0),
+        u_sq=a.u_sq + jnp.sum(u * u, axis=0),
+        last_outside=jnp.maximum(a.last_outside, jnp.max(jnp.where(outside, n, -1), axis=0)),
+        crossings=crossings,
+        last_sign=seen.astype(dtype),
+        t63_index=jnp.where((a.t63_index < 0) & (first_reached < big), first_reached, a.t63_index),
+    )
+
+
+def _initial(c: LaneCoeffs, cfg: KernelConfig, dtype):
+    """State after sample 0 (y = 0, e = r, u = Kp r), its accumulators and the buffer."""
+    sim = cfg.sim
+    lanes = c.k.shape
+    zero = jnp.zeros(lanes, dtype)
+    r = jnp.full(lanes, sim.setpoint, dtype)
+    u0 = c.kp * r
+    state = LoopState(zero, zero, zero, r, u0, jnp.ones(lanes, bool))
+    acc = Accumulators(zero, jnp.full(lanes, -jnp.inf, dtype), jnp.full(lanes, jnp.inf, dtype),
+                       zero, zero, jnp.full(lanes, -1, jnp.int32), jnp.zeros(lanes, jnp.int32),
+                       zero, jnp.full(lanes, -1, jnp.int32))
+    acc = _accumulate(acc, ChunkSamples(zero[None], r[None], u0[None]),
+                      jnp.zeros((1, 1), jnp.int32), c, cfg)
+    # Ring buffer, lane-major and mirrored: u[i] lives in slots (i - 1) mod B and
+    # B + (i - 1) mod B, so that every chunk (which starts at n0 = 1 + m*chunk) writes
+    # one aligned block twice and every delayed window is one contiguous slice.
+    b = cfg.buffer_len
+    buf = jnp.zeros(lanes + (2 * b,), dtype).at[..., b - 1].set(u0).at[..., 2 * b - 1].set(u0)
+    return state, acc, buf
+
+
+def _read_delayed(buf, n0, c: LaneCoeffs, width: int, buffer_len: int):
+    """u[n0-1-L+j] for j = 0..width-1, per lane, as [width, lanes] (one contiguous slice each)."""
+    start = jnp.mod(n0 - 2 - c.lag, buffer_len)
+    window = jax.vmap(lambda row, s: jax.lax.dynamic_slice_in_dim(row, s, width))(buf, start)
+    return window.T
+
+
+def _advance(c, state, acc, buf, block, n0, length: int, cfg: KernelConfig):
+    """Step one chunk from its delayed-input ``block``, fold metrics, write controls back.
+
+    The block of the *next* chunk is read here, after the write, and carried in the
+    scan state: the in-place buffer update then precedes every read of the buffer,
+    which keeps XLA from copying the buffer each iteration.
+    """
+    block = block[: length + 1]
+    n = n0 + jnp.arange(length, dtype=jnp.int32)[:, None]
+    ud = jnp.where(n >= c.lag + 1, c.w0 * block[:-1] + c.w1 * block[1:],
+                   jnp.zeros_like(block[:-1]))
+    state, samples = chunk_step(c, state, ud, cfg.sim)
+    if acc is not None:
+        acc = _accumulate(acc, samples, n, c, cfg)
+    slot = jnp.mod(n0 - 1, cfg.buffer_len)
+    written = samples.u.T
+    buf = jax.lax.dynamic_update_slice_in_dim(buf, written, slot, axis=1)
+    buf = jax.lax.dynamic_update_slice_in_dim(buf, written, slot + cfg.buffer_len, axis=1)
+    next_block = _read_delayed(buf, n0 + length, c, cfg.chunk + 1, cfg.buffer_len)
+    return state, acc, buf, next_block, samples
+
+
+def _scan(c: LaneCoeffs, cfg: KernelConfig, dtype, record: bool, accumulate: bool):
+    state, acc, buf = _initial(c, cfg, dtype)
+    if not accumulate:
+        acc = None
+    block = _read_delayed(buf, jnp.int32(1), c, cfg.chunk + 1, cfg.buffer_len)
+    n_steps = cfg.sim.n_samples - 1
+    n_chunks, rem = divmod(n_steps, cfg.chunk)
+
+    def body(carry, m):
+        state, acc, buf, block = carry
+        n0 = 1 + m * cfg.chunk
+        state, acc, buf, block, samples = _advance(c, state, acc, buf, block, n0, cfg.chunk, cfg)
+        return (state, acc, buf, block), (samples if record else None)
+
+    (state, acc, buf, block), outs = jax.lax.scan(
+        body, (state, acc, buf, block), jnp.arange(n_chunks, dtype=jnp.int32))
+    tail = None
+    if rem:
+        n0 = jnp.int32(1 + n_chunks * cfg.chunk)
+        state, acc, buf, _, tail = _advance(c, state, acc, buf, block, n0, rem, cfg)
+    return state, acc, outs, tail
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def score_kernel(c: LaneCoeffs, cfg: KernelConfig) -> ScoreOutput:
+    """Scoring path: S1 sums accumulated in the scan; memory per lane = buffer + O(1)."""
+    state, acc, _, _ = _scan(c, cfg, c.k.dtype, record=False, accumulate=True)
+    return ScoreOutput(acc, state)
+
+
+class Trajectory(NamedTuple):
+    """Sampled closed-loop signals, [lanes, N] each."""
+
+    y: jax.Array
+    u: jax.Array
+    e: jax.Array
+    finite: jax.Array  # [lanes], bool
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def trajectory_kernel(c: LaneCoeffs, cfg: KernelConfig) -> Trajectory:
+    """Trajectory path: y, u, e at every sample (same chunk step as scoring)."""
+    dtype = c.k.dtype
+    state0, _, _ = _initial(c, cfg, dtype)
+    state, _, outs, tail = _scan(c, cfg, dtype, record=True, accumulate=False)
+    first = ChunkSamples(state0.y, state0.e, state0.u)
+
+    def assemble(i):
+        parts = [first[i][None]]
+        if outs is not None and outs[i].shape[0]:
+            parts.append(outs[i].reshape((-1,) + outs[i].shape[2:]))
+        if tail is not None:
+            parts.append(tail[i])
+        return jnp.concatenate(parts, axis=0).T
+
+    return Trajectory(assemble(0), assemble(2), assemble(1), state.alive)
+
+
+def chunk_class(lag: np.ndarray) -> np.ndarray:
+    """Largest chunk of CHUNK_CLASSES not exceeding max(L, 1), per lane."""
+    lag = np.maximum(np.asarray(lag), 1)
+    out = np.full(lag.shape, CHUNK_CLASSES[0])
+    for c in CHUNK_CLASSES:
+        out = np.where(lag >= c, c, out)
+    return out
+
+
+def buffer_length(max_lag: int, chunk: int) -> int:
+    """Ring buffer length for lags <= max_lag: a power of two >= max_lag + 1, >= 2 chunks."""
+    need = max(int(max_lag) + 1, 2 * chunk, 32)
+    return 1 << math.ceil(math.log2(need))
+
+
+def delay_lag(theta: np.ndarray, sim: SimConfig) -> np.ndarray:
+    """L = ceil(θ/dt) as integers (0 for non-finite θ)."""
+    lag = np.ceil(np.asarray(theta, np.float64) / sim.dt)
+    return np.where(np.isfinite(lag), lag, 0).astype(np.int64)

@@ -1,0 +1,98 @@
+"""One-lane simulation for studies: traceable inputs, so ``jax.vmap`` and ``jax.grad`` work.
+
+``simulate`` runs the same scoring scan as the batched path on a single loop whose
+parameters may be traced values (gains under ``jax.grad``, grids under
+``jax.vmap``). Static settings (horizon, the largest dead time to allow, chunk)
+are keyword arguments and part of the jit cache key.
+
+Example::
+
+    iae = lambda kp: jaxsim.simulate(k, t, 0.0, theta, kp, ki, kd).iae
+    jax.grad(iae)(1.2)                       # dIAE/dKp
+    jax.vmap(jaxsim.simulate, in_axes=(None,) * 4 + (0, 0, None))(...)   # a gain grid
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import simulate as _sim
+from .config import Criteria, SimConfig
+
+
+class LaneMetrics(NamedTuple):
+    """S1 metrics of one lane as JAX scalars (see :mod:`jaxsim.metrics`)."""
+
+    finite: jax.Array
+    iae: jax.Array
+    overshoot_pct: jax.Array
+    sse_pct: jax.Array
+    settling_time: jax.Array  # NaN when unsettled
+    settled: jax.Array
+    crossings: jax.Array
+    t63: jax.Array  # NaN when never reached
+    control_rms: jax.Array
+    y_max: jax.Array
+    y_final: jax.Array
+
+
+def _coeffs(k, tau1, tau2, theta, kp, ki, kd, sim: SimConfig) -> _sim.LaneCoeffs:
+    """Traceable version of ``simulate.lane_coeffs`` for one lane."""
+    dt = sim.dt
+    delay = theta / dt
+    lag = jnp.ceil(delay)
+    sopdt = tau2 > 0
+    a2 = jnp.where(sopdt, dt / jnp.where(sopdt, tau2, 1.0), 0.0)
+    k_theta = jnp.where((lag - 1) * dt >= theta, lag - 1, lag)
+    k_theta = jnp.where(k_theta * dt >= theta, k_theta, k_theta + 1)
+    one = lambda x: jnp.reshape(x, (1,))
+    return _sim.LaneCoeffs(
+        k=one(k), a1=one(dt / tau1), a2=one(a2), sopdt=one(sopdt),
+        w0=one(1.0 - (lag - delay)), w1=one(lag - delay), lag=one(lag.astype(jnp.int32)),
+        kp=one(kp), ki=one(ki), kd_dt=one(kd / dt), k_theta=one(k_theta.astype(jnp.int32)))
+
+
+@functools.partial(jax.jit, static_argnames=("sim", "criteria", "max_theta", "chunk"))
+def simulate(k, tau1, tau2, theta, kp, ki, kd, *, sim: SimConfig = SimConfig(),
+             criteria: Criteria = Criteria(), max_theta: float = 200.0,
+             chunk: int = 1) -> LaneMetrics:
+    """Simulate one PID loop (S2) and return its S1 metrics, differentiably.
+
+    Args:
+      k: process gain. tau1, tau2: lags in s (tau2 = 0: FOPDT with T = tau1).
+      theta: dead time in s, at most ``max_theta``. kp, ki [1/s], kd [s]: PID gains.
+      sim, criteria: static settings. max_theta: sizes the delay buffer.
+      chunk: steps per scan iteration; must not exceed theta/dt (1 is always valid).
+
+    Returns:
+      :class:`LaneMetrics` of JAX scalars.
+    """
+    dtype = jnp.result_type(float)
+    args = [jnp.asarray(a, dtype) for a in (k, tau1, tau2, theta, kp, ki, kd)]
+    c = _coeffs(*args, sim)
+    max_lag = int(np.ceil(max_theta / sim.dt))
+    cfg = _sim.KernelConfig(sim, criteria, chunk=chunk,
+                            buffer_len=_sim.buffer_length(max_lag, chunk))
+    final, acc, _, _ = _sim._scan(c, cfg, dtype, record=False, accumulate=True)
+    n, dt, r = sim.n_samples, sim.dt, sim.setpoint
+    m = min(criteria.tail_samples, n)
+    settled = acc.last_outside[0] < n - 1
+    reached = acc.t63_index[0] >= 0
+    return LaneMetrics(
+        finite=final.alive[0],
+        iae=acc.abs_e[0] * dt,
+        overshoot_pct=jnp.maximum(0.0, (acc.y_max[0] - r) / r) * 100.0,
+        sse_pct=jnp.abs(acc.tail[0] / m - r) / abs(r) * 100.0,
+        settling_time=jnp.where(settled, (acc.last_outside[0] + 1) * dt, jnp.nan),
+        settled=settled,
+        crossings=acc.crossings[0],
+        t63=jnp.where(reached, jnp.maximum(0.0, acc.t63_index[0] * dt - args[3]), jnp.nan),
+        control_rms=jnp.sqrt(acc.u_sq[0] / n),
+        y_max=acc.y_max[0],
+        y_final=final.y[0],
+    )

@@ -1,0 +1,474 @@
+"""Pure conversions between the wire messages and jaxsim's columnar numpy form.
+
+Both sides use this module: the server decodes requests into the columns that
+``jaxsim.evaluate`` takes and encodes its output; the client does the reverse. It
+imports neither grpc nor JAX (the training processes share their GPU with torch and
+vLLM), only numpy and the generated messages.
+
+Validation lives here too. A malformed request raises :class:`RequestError`, which
+names the item index and the field; the service turns it into INVALID_ARGUMENT. A
+well-formed but bad candidate is not an error: jaxsim scores it with reward -1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from reward_server.proto import reward_pb2 as pb
+
+REWARD_VERSION = "pidtune-reward-v1"
+"""Version of the reward definition (S5) this package was built against."""
+
+INPUT_COLUMNS = ("system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd")
+OPTIONAL_INPUT_COLUMNS = ("prev_iae", "completion")
+
+# Output columns of jaxsim.evaluate after the echoed inputs, in order, with the wire
+# message that carries each one. Kept here (not imported from jaxsim) so that the client
+# never imports JAX; tests/reward_server/test_convert.py checks it against
+# jaxsim.OUTPUT_COLUMNS.
+METRIC_COLUMNS = (
+    "finite",
+    "iae",
+    "overshoot_pct",
+    "sse_pct",
+    "settling_time",
+    "settled",
+    "success",
+    "crossings",
+    "t63",
+    "attenuation_ratio",
+    "oscillation_period",
+    "control_rms",
+    "routh_stable",
+    "phase_margin_deg",
+    "crossover_rad_s",
+    "gain_margin",
+    "delay_margin_s",
+    "reward",
+    "r_stab",
+    "r_perf",
+    "r_iae",
+    "r_gain",
+    "r_fmt",
+    "q",
+    "failure_reason",
+)
+_METRICS_FIELDS = tuple(f.name for f in pb.Metrics.DESCRIPTOR.fields)
+_STABILITY_FIELDS = tuple(f.name for f in pb.Stability.DESCRIPTOR.fields)
+_COMPONENT_FIELDS = tuple(f.name for f in pb.RewardComponents.DESCRIPTOR.fields)
+_TOP_FIELDS = ("reward", "success", "failure_reason")
+
+BOOL_COLUMNS = frozenset({"finite", "settled", "success", "routh_stable"})
+INT_COLUMNS = frozenset({"crossings"})
+STR_COLUMNS = frozenset({"failure_reason"})
+
+SYSTEMS = {"fopdt": pb.PROCESS_TYPE_FOPDT, "sopdt": pb.PROCESS_TYPE_SOPDT}
+
+
+def output_columns(has_prev_iae: bool, has_completion: bool) -> tuple[str, ...]:
+    """The keys of ``jaxsim.evaluate``'s output, in order, for the given optional inputs."""
+    cols = list(INPUT_COLUMNS)
+    if has_prev_iae:
+        cols.append("prev_iae")
+    if has_completion:
+        cols.append("completion")
+    return (*cols, *METRIC_COLUMNS)
+
+
+class RequestError(ValueError):
+    """A malformed request. ``str()`` names the item and the field."""
+
+    def __init__(self, message: str, *, index: int | None = None, field: str = ""):
+        self.index = index
+        self.field = field
+        where = f"items[{index}]" if index is not None else ""
+        if field:
+            where = f"{where}.{field}" if where else field
+        super().__init__(f"{where}: {message}" if where else message)
+
+
+@dataclasses.dataclass(frozen=True)
+class Limits:
+    """What a request may hold (server configuration)."""
+
+    max_items: int = 4096
+    max_theta: float = 200.0  # s
+
+
+# --------------------------------------------------------------------------- client
+
+
+def _column(name: str, values: Any, n: int | None, dtype: Any = np.float64) -> np.ndarray:
+    arr = np.asarray(values, dtype=dtype)
+    if arr.ndim != 1:
+        raise ValueError(f"column {name!r} must be 1-D, got shape {arr.shape}")
+    if n is not None and arr.shape[0] != n:
+        raise ValueError(f"column {name!r} has {arr.shape[0]} rows, expected {n}")
+    return arr
+
+
+def score_request_from_columns(
+    system: Sequence[str],
+    k: Any,
+    t: Any,
+    tau1: Any,
+    tau2: Any,
+    theta: Any,
+    kp: Any,
+    ki: Any,
+    kd: Any,
+    prev_iae: Any = None,
+    completion: Sequence[str | None] | None = None,
+    *,
+    truncated: Any = None,
+    group_id: Sequence[str] | None = None,
+) -> pb.ScoreRequest:
+    """Build a ScoreRequest from ``jaxsim.evaluate``'s columns.
+
+    kp/ki/kd are the current controller's gains; a row without a completion (None) has
+    them as its candidate, as in ``jaxsim.evaluate``. NaN ``prev_iae`` means absent.
+
+    Raises:
+      ValueError: ragged columns or an unknown ``system`` value (names row and value).
+    """
+    sys_list = [str(s) for s in np.asarray(system, dtype=object).reshape(-1)]
+    n = len(sys_list)
+    types = []
+    for i, s in enumerate(sys_list):
+        code = SYSTEMS.get(s.lower())
+        if code is None:
+            raise ValueError(f"system[{i}] = {s!r}: must be 'fopdt' or 'sopdt'")
+        types.append(code)
+    cols = [
+        _column(name, v, n).tolist()
+        for name, v in (
+            ("k", k),
+            ("t", t),
+            ("tau1", tau1),
+            ("tau2", tau2),
+            ("theta", theta),
+            ("kp", kp),
+            ("ki", ki),
+            ("kd", kd),
+        )
+    ]
+    k_, t_, tau1_, tau2_, theta_, kp_, ki_, kd_ = cols
+    prev = None if prev_iae is None else _column("prev_iae", prev_iae, n).tolist()
+    comp = None if completion is None else list(np.asarray(completion, dtype=object))
+    if comp is not None and len(comp) != n:
+        raise ValueError(f"column 'completion' has {len(comp)} rows, expected {n}")
+    trunc = (
+        [False] * n if truncated is None else _column("truncated", truncated, n, bool).tolist()
+    )
+    if group_id is not None and len(group_id) != n:
+        raise ValueError(f"column 'group_id' has {len(group_id)} rows, expected {n}")
+
+    items = []
+    for i in range(n):
+        if types[i] == pb.PROCESS_TYPE_FOPDT:
+            process = pb.Process(type=types[i], k=k_[i], t=t_[i], theta=theta_[i])
+        else:
+            process = pb.Process(
+                type=types[i], k=k_[i], tau1=tau1_[i], tau2=tau2_[i], theta=theta_[i]
+            )
+        current = pb.Gains(kp=kp_[i], ki=ki_[i], kd=kd_[i])
+        item = pb.ScoreItem(process=process, current=current)
+        if prev is not None and not math.isnan(prev[i]):
+            item.prev_iae = prev[i]
+        if group_id is not None:
+            item.group_id = str(group_id[i])
+        text = None if comp is None else comp[i]
+        if text is None or (isinstance(text, float) and math.isnan(text)):
+            item.gains.CopyFrom(current)
+        else:
+            item.completion.text = str(text)
+            item.completion.truncated = bool(trunc[i])
+        items.append(item)
+    return pb.ScoreRequest(items=items)
+
+
+def result_columns(results: Sequence[pb.ScoreResult] | Sequence[pb.SimulateResult]) -> dict[str, np.ndarray]:
+    """Per-item results -> the metric/reward columns of ``jaxsim.evaluate`` (numpy)."""
+    n = len(results)
+    out: dict[str, list] = {}
+    is_score = n == 0 or isinstance(results[0], pb.ScoreResult)
+    metrics = [r.metrics for r in results]
+    stability = [r.stability for r in results]
+    for f in _METRICS_FIELDS:
+        out[f] = [getattr(m, f) for m in metrics]
+    for f in _STABILITY_FIELDS:
+        out[f] = [getattr(s, f) for s in stability]
+    if is_score:
+        comps = [r.components for r in results]
+        for f in _COMPONENT_FIELDS:
+            out[f] = [getattr(c, f) for c in comps]
+        for f in _TOP_FIELDS:
+            out[f] = [getattr(r, f) for r in results]
+    return {name: _typed(name, out[name]) for name in METRIC_COLUMNS if name in out}
+
+
+def _typed(name: str, values: list) -> np.ndarray:
+    if name in BOOL_COLUMNS:
+        return np.asarray(values, dtype=bool)
+    if name in INT_COLUMNS:
+        return np.asarray(values, dtype=np.int64)
+    if name in STR_COLUMNS:
+        return np.asarray(values, dtype=object)
+    return np.asarray(values, dtype=np.float64)
+
+
+def parsed_columns(response: pb.ScoreResponse) -> dict[str, np.ndarray]:
+    """The simulated gains per item (parsed from the completion, or the candidate's)."""
+    return {
+        f"parsed_{g}": np.asarray([getattr(r.parsed, g) for r in response.results])
+        for g in ("kp", "ki", "kd")
+    }
+
+
+def settings_dict(sim: pb.SimSettings, criteria: pb.CriteriaSettings) -> dict[str, Any]:
+    """Settings messages as a flat dict (``sim.*`` and ``criteria.*`` keys)."""
+    out: dict[str, Any] = {}
+    for prefix, msg in (("sim", sim), ("criteria", criteria)):
+        for f in msg.DESCRIPTOR.fields:
+            out[f"{prefix}.{f.name}"] = getattr(msg, f.name)
+    return out
+
+
+# --------------------------------------------------------------------------- server
+
+
+def _first_bad(mask: np.ndarray) -> int | None:
+    idx = np.flatnonzero(mask)
+    return int(idx[0]) if idx.size else None
+
+
+def _check_count(n: int, limits: Limits) -> None:
+    if n == 0:
+        raise RequestError("request has no items", field="items")
+    if n > limits.max_items:
+        raise RequestError(
+            f"request has {n} items, more than the limit of {limits.max_items} "
+            "(server flag --max-items)",
+            field="items",
+        )
+
+
+def _process_columns(
+    processes: Sequence[pb.Process], has_process: Sequence[bool], limits: Limits, prefix: str = "process"
+) -> dict[str, np.ndarray]:
+    """Validate processes; FOPDT rows get tau1 = tau2 = NaN, SOPDT rows t = NaN."""
+    n = len(processes)
+    missing = _first_bad(~np.asarray(has_process, dtype=bool))
+    if missing is not None:
+        raise RequestError("missing", index=missing, field=prefix)
+    types = np.fromiter((p.type for p in processes), dtype=np.int64, count=n)
+    bad = _first_bad((types != pb.PROCESS_TYPE_FOPDT) & (types != pb.PROCESS_TYPE_SOPDT))
+    if bad is not None:
+        code = int(types[bad])
+        name = pb.ProcessType.Name(code) if code in pb.ProcessType.values() else str(code)
+        raise RequestError(
+            f"{name} is not a process type; use PROCESS_TYPE_FOPDT or PROCESS_TYPE_SOPDT",
+            index=bad,
+            field=f"{prefix}.type",
+        )
+    fopdt = types == pb.PROCESS_TYPE_FOPDT
+    cols = {
+        name: np.fromiter((getattr(p, name) for p in processes), dtype=np.float64, count=n)
+        for name in ("k", "t", "tau1", "tau2", "theta")
+    }
+
+    def positive(name: str, rows: np.ndarray) -> None:
+        v = cols[name]
+        bad = _first_bad(rows & ~(np.isfinite(v) & (v > 0)))
+        if bad is not None:
+            raise RequestError(
+                f"{float(v[bad])!r} must be finite and > 0", index=bad, field=f"{prefix}.{name}"
+            )
+
+    all_rows = np.ones(n, dtype=bool)
+    positive("k", all_rows)
+    positive("t", fopdt)
+    positive("tau1", ~fopdt)
+    positive("tau2", ~fopdt)
+    theta = cols["theta"]
+    bad = _first_bad(~(np.isfinite(theta) & (theta >= 0)))
+    if bad is not None:
+        raise RequestError(
+            f"{float(theta[bad])!r} must be finite and >= 0", index=bad, field=f"{prefix}.theta"
+        )
+    bad = _first_bad(theta > limits.max_theta)
+    if bad is not None:
+        raise RequestError(
+            f"{float(theta[bad])!r} s is beyond the configured maximum dead time "
+            f"{limits.max_theta!r} s (server flag --max-theta)",
+            index=bad,
+            field=f"{prefix}.theta",
+        )
+    cols["t"] = np.where(fopdt, cols["t"], np.nan)
+    cols["tau1"] = np.where(fopdt, np.nan, cols["tau1"])
+    cols["tau2"] = np.where(fopdt, np.nan, cols["tau2"])
+    system = np.where(fopdt, "fopdt", "sopdt").astype(object)
+    return {"system": system, **cols}
+
+
+def columns_from_score_request(request: pb.ScoreRequest, limits: Limits) -> dict[str, Any]:
+    """Decode and validate a ScoreRequest into ``jaxsim.evaluate`` keyword columns.
+
+    Returns a dict with the nine input columns, ``prev_iae`` (NaN where absent),
+    ``completion`` (object array, None for gains candidates), ``truncated`` (bool) and
+    ``group_id`` (list of str, not a jaxsim input).
+
+    Raises:
+      RequestError: the request is malformed (see the module docstring).
+    """
+    items = request.items
+    n = len(items)
+    _check_count(n, limits)
+    cols = _process_columns(
+        [it.process for it in items], [it.HasField("process") for it in items], limits
+    )
+    which = [it.WhichOneof("candidate") for it in items]
+    bad = _first_bad(np.asarray([w is None for w in which]))
+    if bad is not None:
+        raise RequestError(
+            "no candidate: set exactly one of 'completion' or 'gains'",
+            index=bad,
+            field="candidate",
+        )
+    kp = np.empty(n)
+    ki = np.empty(n)
+    kd = np.empty(n)
+    prev_iae = np.full(n, np.nan)
+    completion = np.full(n, None, dtype=object)
+    truncated = np.zeros(n, dtype=bool)
+    for i, (it, w) in enumerate(zip(items, which)):
+        g = it.gains if w == "gains" else it.current
+        kp[i], ki[i], kd[i] = g.kp, g.ki, g.kd
+        if w == "completion":
+            completion[i] = it.completion.text
+            truncated[i] = it.completion.truncated
+        if it.HasField("prev_iae"):
+            prev_iae[i] = it.prev_iae
+    # Current gains are echoed as inputs; a candidate's own gains may be anything
+    # (jaxsim scores negative or non-finite gains as invalid).
+    cur = np.asarray([[it.current.kp, it.current.ki, it.current.kd] for it in items])
+    bad = _first_bad(~np.all(np.isfinite(cur), axis=1))
+    if bad is not None:
+        j = int(np.flatnonzero(~np.isfinite(cur[bad]))[0])
+        raise RequestError(
+            f"{float(cur[bad, j])!r} must be finite", index=bad, field=f"current.{('kp', 'ki', 'kd')[j]}"
+        )
+    bad = _first_bad(np.isnan(prev_iae) & np.asarray([it.HasField("prev_iae") for it in items]))
+    if bad is None:
+        bad = _first_bad(prev_iae < 0)
+    if bad is not None:
+        raise RequestError(
+            f"{float(prev_iae[bad])!r} must be >= 0 (leave it unset when unknown)",
+            index=bad,
+            field="prev_iae",
+        )
+    cols.update(kp=kp, ki=ki, kd=kd, prev_iae=prev_iae, completion=completion)
+    cols["truncated"] = truncated
+    cols["group_id"] = [it.group_id for it in items]
+    return cols
+
+
+def columns_from_simulate_request(request: pb.SimulateRequest, limits: Limits) -> dict[str, Any]:
+    """Decode and validate a SimulateRequest into ``jaxsim.evaluate`` columns (gains rows)."""
+    items = request.items
+    n = len(items)
+    _check_count(n, limits)
+    cols = _process_columns(
+        [it.process for it in items], [it.HasField("process") for it in items], limits
+    )
+    missing = _first_bad(np.asarray([not it.HasField("gains") for it in items]))
+    if missing is not None:
+        raise RequestError("missing", index=missing, field="gains")
+    for g in ("kp", "ki", "kd"):
+        cols[g] = np.fromiter((getattr(it.gains, g) for it in items), dtype=np.float64, count=n)
+    return cols
+
+
+def _status(reward: float, failure: str, success: bool) -> int:
+    if failure:
+        return pb.ITEM_STATUS_UNSAFE
+    return pb.ITEM_STATUS_SUCCESS if success else pb.ITEM_STATUS_SAFE
+
+
+def _lists(out: Mapping[str, np.ndarray], names: Sequence[str]) -> list[list]:
+    return [np.asarray(out[name]).tolist() for name in names]
+
+
+def _metrics_and_stability(out: Mapping[str, np.ndarray]) -> tuple[list, list]:
+    m_cols = _lists(out, _METRICS_FIELDS)
+    s_cols = _lists(out, _STABILITY_FIELDS)
+    metrics = [pb.Metrics(**dict(zip(_METRICS_FIELDS, row))) for row in zip(*m_cols)]
+    stability = [pb.Stability(**dict(zip(_STABILITY_FIELDS, row))) for row in zip(*s_cols)]
+    return metrics, stability
+
+
+def score_response_from_columns(
+    out: Mapping[str, np.ndarray],
+    parsed: Mapping[str, np.ndarray],
+    group_id: Sequence[str],
+    *,
+    reward_version: str,
+    sim: pb.SimSettings,
+    criteria: pb.CriteriaSettings,
+) -> pb.ScoreResponse:
+    """Encode ``jaxsim.evaluate``'s output (and the simulated gains) as a ScoreResponse."""
+    metrics, stability = _metrics_and_stability(out)
+    comps = [
+        pb.RewardComponents(**dict(zip(_COMPONENT_FIELDS, row)))
+        for row in zip(*_lists(out, _COMPONENT_FIELDS))
+    ]
+    reward, success, failure = _lists(out, _TOP_FIELDS)
+    pkp, pki, pkd = (np.asarray(parsed[f"parsed_{g}"]).tolist() for g in ("kp", "ki", "kd"))
+    results = [
+        pb.ScoreResult(
+            reward=reward[i],
+            components=comps[i],
+            parsed=pb.Gains(kp=pkp[i], ki=pki[i], kd=pkd[i]),
+            metrics=metrics[i],
+            stability=stability[i],
+            success=success[i],
+            safe=not failure[i],
+            status=_status(reward[i], failure[i], success[i]),
+            failure_reason=failure[i],
+            group_id=group_id[i],
+        )
+        for i in range(len(reward))
+    ]
+    return pb.ScoreResponse(
+        results=results, reward_version=reward_version, sim=sim, criteria=criteria
+    )
+
+
+def simulate_response_from_columns(
+    out: Mapping[str, np.ndarray],
+    *,
+    time: np.ndarray | None,
+    trajectories: Mapping[str, np.ndarray] | None,
+    reward_version: str,
+    sim: pb.SimSettings,
+    criteria: pb.CriteriaSettings,
+) -> pb.SimulateResponse:
+    """Encode metrics (and optional y/u/e trajectories [rows, M]) as a SimulateResponse."""
+    metrics, stability = _metrics_and_stability(out)
+    results = [pb.SimulateResult(metrics=m, stability=s) for m, s in zip(metrics, stability)]
+    if trajectories is not None:
+        for i, r in enumerate(results):
+            r.trajectory.y.extend(trajectories["y"][i].tolist())
+            r.trajectory.u.extend(trajectories["u"][i].tolist())
+            r.trajectory.e.extend(trajectories["e"][i].tolist())
+    resp = pb.SimulateResponse(
+        results=results, reward_version=reward_version, sim=sim, criteria=criteria
+    )
+    if time is not None:
+        resp.time.extend(np.asarray(time).tolist())
+    return resp

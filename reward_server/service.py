@@ -1,0 +1,266 @@
+"""RewardServicer: decode -> jaxsim (through the micro-batcher) -> encode. No maths here.
+
+The reward is defined in jaxsim only; this module turns requests into
+``jaxsim.evaluate`` calls (``convert`` does the decoding and validation, ``batching``
+the coalescing) and reports the settings used, so clients can check them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import threading
+import time
+from typing import Any
+
+import grpc
+import jaxsim
+import numpy as np
+from jaxsim.config import Criteria, SimConfig
+
+from reward_server import convert
+from reward_server.batching import JobDropped, MicroBatcher, padded_size
+from reward_server.config import ServerConfig
+from reward_server.proto import reward_pb2 as pb, reward_pb2_grpc as pb_grpc
+
+log = logging.getLogger(__name__)
+
+SERVICE_NAME = pb.DESCRIPTOR.services_by_name["RewardService"].full_name
+REWARD_VERSION = getattr(jaxsim, "REWARD_VERSION", convert.REWARD_VERSION)
+
+
+def eval_config(cfg: ServerConfig) -> jaxsim.EvalConfig:
+    """The jaxsim configuration a server with ``cfg`` evaluates with."""
+    return jaxsim.EvalConfig(
+        sim=SimConfig(sim_time=cfg.sim_time, n_samples=cfg.n_samples),
+        criteria=Criteria(),
+        dtype=cfg.dtype,
+        lane_buckets=cfg.lane_buckets,
+        max_theta=cfg.max_theta,
+    )
+
+
+def settings_messages(config: jaxsim.EvalConfig) -> tuple[pb.SimSettings, pb.CriteriaSettings]:
+    sim, crit = config.sim, config.criteria
+    return (
+        pb.SimSettings(
+            sim_time=sim.sim_time,
+            n_samples=sim.n_samples,
+            setpoint=sim.setpoint,
+            y_bound=sim.y_bound,
+            dtype=config.dtype,
+            max_theta=float(config.max_theta) if config.max_theta is not None else math.nan,
+        ),
+        pb.CriteriaSettings(
+            **{f.name: getattr(crit, f.name) for f in pb.CriteriaSettings.DESCRIPTOR.fields}
+        ),
+    )
+
+
+def evaluate_columns(columns: dict[str, Any], config: jaxsim.EvalConfig) -> dict[str, Any]:
+    """One ``jaxsim.evaluate`` call on decoded columns (the batcher's evaluate_fn)."""
+    completion = columns["completion"]
+    has_completion = any(c is not None for c in completion)
+    return jaxsim.evaluate(
+        columns["system"],
+        columns["k"],
+        columns["t"],
+        columns["tau1"],
+        columns["tau2"],
+        columns["theta"],
+        columns["kp"],
+        columns["ki"],
+        columns["kd"],
+        prev_iae=columns["prev_iae"],
+        completion=completion if has_completion else None,
+        truncated=columns["truncated"] if has_completion else None,
+        config=config,
+    )
+
+
+def parsed_gains(columns: dict[str, Any], out: dict[str, Any]) -> dict[str, np.ndarray]:
+    """The gains each row was scored with: parsed from its completion, or its own."""
+    if all(f"parsed_{g}" in out for g in ("kp", "ki", "kd")):
+        return {f"parsed_{g}": np.asarray(out[f"parsed_{g}"]) for g in ("kp", "ki", "kd")}
+    parsed = {f"parsed_{g}": np.array(columns[g], dtype=np.float64) for g in ("kp", "ki", "kd")}
+    for i, text in enumerate(columns["completion"]):
+        if text is not None:
+            p = jaxsim.parse_completion(text, truncated=bool(columns["truncated"][i]))
+            parsed["parsed_kp"][i], parsed["parsed_ki"][i], parsed["parsed_kd"][i] = (
+                p.kp,
+                p.ki,
+                p.kd,
+            )
+    return parsed
+
+
+@dataclasses.dataclass
+class CallStats:
+    """Per-call counters for the periodic summary (thread-safe)."""
+
+    _lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)
+    calls: int = 0
+    items: int = 0
+    errors: int = 0
+    latencies_s: list = dataclasses.field(default_factory=list)
+
+    def record(self, items: int, latency_s: float, ok: bool) -> None:
+        with self._lock:
+            self.calls += 1
+            self.items += items
+            self.errors += 0 if ok else 1
+            self.latencies_s.append(latency_s)
+
+    def take(self) -> tuple[int, int, int, list]:
+        with self._lock:
+            out = (self.calls, self.items, self.errors, self.latencies_s)
+            self.calls = self.items = self.errors = 0
+            self.latencies_s = []
+        return out
+
+
+class RewardServicer(pb_grpc.RewardServiceServicer):
+    """Dispatches Score and Simulate; the work is in convert, batching and jaxsim."""
+
+    def __init__(self, cfg: ServerConfig, batcher: MicroBatcher, config: jaxsim.EvalConfig):
+        self.cfg = cfg
+        self.batcher = batcher
+        self.config = config
+        self.limits = convert.Limits(max_items=cfg.max_items, max_theta=cfg.max_theta)
+        self.sim_settings, self.criteria_settings = settings_messages(config)
+        self.ready = threading.Event()
+        self.stats = CallStats()
+
+    # ---------------------------------------------------------------- helpers
+    def _check_ready(self, context: grpc.ServicerContext) -> None:
+        if not self.ready.is_set():
+            context.abort(grpc.StatusCode.UNAVAILABLE, "warming up: compiling the lane buckets")
+
+    @staticmethod
+    def _deadline(context: grpc.ServicerContext) -> float | None:
+        remaining = context.time_remaining()
+        return None if remaining is None else time.monotonic() + remaining
+
+    def _wait(self, handle, context: grpc.ServicerContext, what: str) -> Any:
+        context.add_callback(handle.cancel)  # a cancelled call's work is dropped
+        remaining = context.time_remaining()
+        try:
+            return handle.result(timeout=remaining)
+        except TimeoutError:
+            handle.cancel()
+            context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, f"{what}: deadline exceeded")
+        except JobDropped as exc:
+            code = (
+                grpc.StatusCode.CANCELLED
+                if exc.reason == "cancelled"
+                else grpc.StatusCode.DEADLINE_EXCEEDED
+            )
+            context.abort(code, f"{what}: {exc.reason} before the simulation ran")
+        except Exception as exc:  # an error inside jaxsim: report, do not hide
+            log.exception("%s failed", what)
+            context.abort(grpc.StatusCode.INTERNAL, f"{what}: {type(exc).__name__}: {exc}")
+
+    def _decode(self, fn, request, context: grpc.ServicerContext) -> dict[str, Any]:
+        try:
+            return fn(request, self.limits)
+        except convert.RequestError as exc:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc))
+
+    def _finish(self, method: str, n: int, t0: float, context, ok: bool) -> None:
+        dt = time.perf_counter() - t0
+        self.stats.record(n, dt, ok)
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug("%s items=%d ok=%s %.1f ms peer=%s", method, n, ok, dt * 1e3, context.peer())
+
+    # ---------------------------------------------------------------- RPCs
+    def Score(self, request: pb.ScoreRequest, context: grpc.ServicerContext) -> pb.ScoreResponse:
+        t0 = time.perf_counter()
+        ok = False
+        try:
+            self._check_ready(context)
+            cols = self._decode(convert.columns_from_score_request, request, context)
+            group_id = cols.pop("group_id")
+            n = len(group_id)
+            handle = self.batcher.submit(cols, n, self._deadline(context))
+            out = self._wait(handle, context, "Score")
+            resp = convert.score_response_from_columns(
+                out,
+                parsed_gains(cols, out),
+                group_id,
+                reward_version=REWARD_VERSION,
+                sim=self.sim_settings,
+                criteria=self.criteria_settings,
+            )
+            ok = True
+            return resp
+        finally:
+            self._finish("Score", len(request.items), t0, context, ok)
+
+    def Simulate(
+        self, request: pb.SimulateRequest, context: grpc.ServicerContext
+    ) -> pb.SimulateResponse:
+        t0 = time.perf_counter()
+        ok = False
+        try:
+            self._check_ready(context)
+            cols = self._decode(convert.columns_from_simulate_request, request, context)
+            n = len(cols["k"])
+            decimate = int(request.decimate) or 1
+            if request.trajectories:
+                self._check_trajectory_size(n, decimate, context)
+            cols.update(
+                prev_iae=np.full(n, np.nan),
+                completion=np.full(n, None, dtype=object),
+                truncated=np.zeros(n, dtype=bool),
+            )
+            deadline = self._deadline(context)
+            handle = self.batcher.submit(cols, n, deadline)
+            traj_handle = None
+            if request.trajectories:
+                traj_handle = self.batcher.submit_call(
+                    lambda: self._trajectories(cols, decimate), deadline
+                )
+            out = self._wait(handle, context, "Simulate")
+            time_grid, traj = None, None
+            if traj_handle is not None:
+                time_grid, traj = self._wait(traj_handle, context, "Simulate trajectories")
+            resp = convert.simulate_response_from_columns(
+                out,
+                time=time_grid,
+                trajectories=traj,
+                reward_version=REWARD_VERSION,
+                sim=self.sim_settings,
+                criteria=self.criteria_settings,
+            )
+            ok = True
+            return resp
+        finally:
+            self._finish("Simulate", len(request.items), t0, context, ok)
+
+    def _check_trajectory_size(self, n: int, decimate: int, context) -> None:
+        m = -(-self.config.sim.n_samples // decimate)
+        size = n * 3 * m * 8
+        if size > 0.9 * self.cfg.max_message_bytes:
+            context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                f"decimate: {n} trajectories x 3 signals x {m} samples ({size / 2**20:.1f} MiB) "
+                f"exceed the message limit of {self.cfg.max_message_bytes / 2**20:.1f} MiB "
+                "(server flag --max-message-mb); raise decimate or send fewer items",
+            )
+
+    def _trajectories(self, cols: dict[str, Any], decimate: int):
+        """y/u/e of every row, padded to a lane bucket so no new shape is compiled."""
+        n = len(cols["k"])
+        size = padded_size(n, self.config.lane_buckets)
+        keys = ("system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd")
+        padded = {
+            key: np.concatenate([np.asarray(cols[key]), np.repeat(np.asarray(cols[key])[:1], size - n)])
+            for key in keys
+        }
+        tr = jaxsim.simulate_trajectories(
+            *(padded[key] for key in keys), config=self.config.sim, decimate=decimate
+        )
+        return np.asarray(tr.time), {
+            name: np.asarray(getattr(tr, name))[:n] for name in ("y", "u", "e")
+        }

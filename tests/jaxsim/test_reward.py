@@ -1,0 +1,506 @@
+"""Reward of S5 (S12-S32): every branch and boundary, worked by hand.
+
+Each expected value is computed in the test from the paper's formula, with the
+arithmetic written out; the code under test is never its own oracle.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from jaxsim import reward as R
+from jaxsim.config import Criteria
+
+ATOL = 1e-12  # float64 round-off of a handful of operations
+
+
+def close(actual, expected, atol=ATOL):
+    np.testing.assert_allclose(
+        np.asarray(actual, dtype=np.float64), expected, rtol=0, atol=atol
+    )
+
+
+# ----------------------------------------------------------------- R_stab (S21)
+
+
+@pytest.mark.parametrize(
+    "routh, pm, expected",
+    [
+        (True, 60.0, 1.0),  # PM > 45
+        (True, 45.0000001, 1.0),
+        (True, 45.0, 0.5 + (45.0 - 30.0) / 30.0),  # = 1.0 at the boundary
+        (True, 40.0, 0.5 + 10.0 / 30.0),  # 0.8333...
+        (True, 30.0, 30.0 / 60.0),  # = 0.5, lower branch includes 30
+        (True, 30.000003, 0.5 + 0.000003 / 30.0),  # continuous from above
+        (True, 15.0, 15.0 / 60.0),  # 0.25
+        (True, 1e-9, 1e-9 / 60.0),
+        (True, 0.0, -1.0),  # PM <= 0 unsafe
+        (True, -20.0, -1.0),
+        (True, math.nan, 0.0),  # no crossover, Routh safe
+        (False, math.nan, -1.0),  # Routh unsafe
+        (False, 60.0, -1.0),
+    ],
+)
+def test_r_stab(routh, pm, expected):
+    close(R.r_stab(np.array([routh]), np.array([pm])), [expected])
+
+
+# ------------------------------------------------------------- T_s,ref (S22)
+
+
+def test_settling_reference():
+    # theta = 20, Tc = 100: lambda = 2 max(20, 10) = 40; T_ref = 20 - ln(0.05) 40.
+    close(R.settling_reference(20.0, 100.0), 20.0 - math.log(0.05) * 40.0)
+    # theta = 5, Tc = 100: lambda = 2 max(5, 10) = 20; T_ref = 5 + 2.995732... * 20.
+    close(R.settling_reference(5.0, 100.0), 5.0 + 2.995732273553991 * 20.0, 1e-9)
+
+
+# ------------------------------------------------------------- R_perf (S23-S26)
+
+TREF = 100.0
+
+
+def perf(mp=0.0, ts=50.0, settled=True, ess=0.0, sim_time=4000.0):
+    return float(
+        R.r_perf(
+            np.array([mp]),
+            np.array([ts]),
+            np.array([settled]),
+            np.array([ess]),
+            np.array([TREF]),
+            np.array([sim_time]),
+        )[0]
+    )
+
+
+@pytest.mark.parametrize(
+    "mp, r_os",
+    [
+        (0.0, 1.0),
+        (5.0, 1.0),  # M_p <= 5
+        (10.0, 1.0 - (10.0 - 5.0) / 10.0),  # 0.5
+        (15.0, 1.0 - (15.0 - 5.0) / 10.0),  # 0.0 at 15
+        (20.0, -0.5 * (20.0 - 15.0) / 15.0),  # -1/6
+        (30.0, -0.5 * (30.0 - 15.0) / 15.0),  # -0.5 at 30
+        (45.0, -0.5),  # > 30
+    ],
+)
+def test_r_perf_overshoot_branches(mp, r_os):
+    # r_set = 1 (q_s = 0.5), r_ss = 1 (e_ss = 0): R = 5/12 r_os + 4/12 + 3/12.
+    close(perf(mp=mp), 5.0 / 12.0 * r_os + 4.0 / 12.0 + 3.0 / 12.0)
+
+
+@pytest.mark.parametrize(
+    "ess, r_ss",
+    [
+        (0.0, 1.0),
+        (0.1, 1.0),  # e_ss <= 0.1
+        (0.55, 1.0 - (0.55 - 0.1) / 0.9),  # 0.5
+        (1.0, 1.0 - (1.0 - 0.1) / 0.9),  # 0.0 at 1
+        (1.5, -0.5 * (1.5 - 1.0)),  # -0.25
+        (2.0, -0.5 * (2.0 - 1.0)),  # -0.5 at 2
+        (7.0, -0.5),
+    ],
+)
+def test_r_perf_steady_state_branches(ess, r_ss):
+    close(perf(ess=ess), 5.0 / 12.0 + 4.0 / 12.0 + 3.0 / 12.0 * r_ss)
+
+
+@pytest.mark.parametrize(
+    "ts, r_set",
+    [
+        (50.0, 1.0),
+        (100.0, 1.0),  # q_s <= 1
+        (150.0, 1.0 - 1.3 * (1.5 - 1.0)),  # 0.35
+        (200.0, 1.0 - 1.3 * (2.0 - 1.0)),  # -0.3 at q_s = 2
+        (250.0, -0.3),
+    ],
+)
+def test_r_perf_settling_branches(ts, r_set):
+    close(perf(ts=ts), 5.0 / 12.0 + 4.0 / 12.0 * r_set + 3.0 / 12.0)
+
+
+def test_r_perf_unsettled_uses_sim_time():
+    # Unsettled: T_s = sim_time. sim_time = 150 -> q_s = 1.5 -> r_set = 0.35.
+    expected = 5.0 / 12.0 + 4.0 / 12.0 * (1.0 - 1.3 * 0.5) + 3.0 / 12.0
+    close(perf(ts=math.nan, settled=False, sim_time=150.0), expected)
+    # A settling time reported with settled = False is ignored as well.
+    close(perf(ts=10.0, settled=False, sim_time=150.0), expected)
+    # With the paper's horizon q_s = 40 -> r_set = -0.3.
+    close(perf(ts=math.nan, settled=False), 5.0 / 12.0 + 4.0 / 12.0 * -0.3 + 3.0 / 12.0)
+
+
+def test_r_perf_worst_case_and_nan():
+    close(
+        perf(mp=80.0, ts=900.0, ess=9.0),
+        5.0 / 12.0 * -0.5 + 4.0 / 12.0 * -0.3 + 3.0 / 12.0 * -0.5,
+    )
+    assert math.isnan(perf(mp=math.nan))
+
+
+# ------------------------------------------------------------- R_iae (S28)
+
+
+@pytest.mark.parametrize(
+    "iae, prev, expected",
+    [
+        (50.0, 100.0, math.tanh(2 * (100.0 - 50.0) / 100.0)),  # tanh(1)
+        (150.0, 100.0, math.tanh(2 * (100.0 - 150.0) / 100.0)),  # tanh(-1)
+        (100.0, 100.0, 0.0),
+        (1.0, math.nan, 0.0),  # no previous IAE
+        (1e-9, 0.0, math.tanh(2 * (0.0 - 1e-9) / 1e-8)),  # floor 1e-8
+        (2.0, -4.0, math.tanh(2 * (-4.0 - 2.0) / 4.0)),  # |IAE_prev|
+    ],
+)
+def test_r_iae(iae, prev, expected):
+    close(R.r_iae(np.array([iae]), np.array([prev])), [expected])
+
+
+# ------------------------------------------------------------- R_gain (S29-S32)
+
+
+def gain(kp, ki, kd, k=0.5, tc=200.0, ref=(2.0, 0.01, 40.0)):
+    return float(
+        R.r_gain(
+            np.array([k]),
+            np.array([tc]),
+            np.array([kp]),
+            np.array([ki]),
+            np.array([kd]),
+            np.array([ref[0]]),
+            np.array([ref[1]]),
+            np.array([ref[2]]),
+        )[0]
+    )
+
+
+def test_r_gain_limits():
+    # K = 0.5, Tc = 200, reference (2, 0.01, 40):
+    # g_ref = (0.5*2, 0.5*0.01*200, 0.5*40/200) = (1, 1, 0.1)
+    # limits = (4, 4, 0.6) -> Kp limit 8, Ki limit 0.04, Kd limit 240.
+    assert gain(2.0, 0.01, 40.0) == 0.0
+    assert gain(8.0, 0.04, 240.0) == 0.0  # exactly at every soft limit
+    # Kp twice the limit: xi_p = ln((8 + eps)/(4 + eps)) = ln 2.
+    close(gain(16.0, 0.01, 40.0), -(math.log(2.0) ** 2))
+    # All three e times their limit: sum = 3 (ln e)^2 = 3 -> capped at -1.
+    close(gain(8 * math.e, 0.04 * math.e, 240 * math.e), -1.0)
+    # Kd 1.5 x limit and Ki 1.2 x limit: -(ln 1.5^2 + ln 1.2^2).
+    close(gain(2.0, 0.048, 360.0), -(math.log(1.5) ** 2 + math.log(1.2) ** 2))
+
+
+def test_r_gain_reference_floor():
+    # Reference Ki = 0 -> g_i,ref = max(0.01, 0) = 0.01 -> l_i = 0.04, i.e.
+    # Ki limit = 0.04 / (K Tc) = 0.04 / 100 = 4e-4. At Ki = 8e-4: xi = ln 2.
+    assert gain(2.0, 4e-4, 40.0, ref=(2.0, 0.0, 40.0)) == 0.0
+    # With eps = 1e-12 in both terms: xi = ln((0.08 + eps)/(0.04 + eps)).
+    eps = 1e-12
+    close(
+        gain(2.0, 8e-4, 40.0, ref=(2.0, 0.0, 40.0)),
+        -(math.log((0.08 + eps) / (0.04 + eps)) ** 2),
+    )
+
+
+# ------------------------------------------------------------- Q and R (S12-S13)
+
+
+def test_quality_weights_and_clip():
+    close(R.quality(1.0, 1.0, 1.0, 0.0, 1.0), 0.35 + 0.35 + 0.15 + 0.0 + 0.05)
+    close(
+        R.quality(0.5, -0.2, 0.3, -0.4, 0.7),
+        0.35 * 0.5 + 0.35 * -0.2 + 0.15 * 0.3 + 0.10 * -0.4 + 0.05 * 0.7,
+    )
+    close(R.quality(-1.0, -1.0, -1.0, -1.0, 0.0), -0.95)
+    close(R.quality(3.0, 3.0, 3.0, 3.0, 3.0), 1.0)  # clip
+    assert sum(R.WEIGHTS.values()) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    "safe, success, q, expected",
+    [
+        (False, True, 0.9, -1.0),
+        (False, False, -0.3, -1.0),
+        (True, False, -1.0, -0.5 + 0.0 / 4),  # -0.5, bottom of the safe band
+        (True, False, 1.0, -0.5 + 2.0 / 4),  # 0.0, top
+        (True, False, 0.2, -0.5 + 1.2 / 4),  # -0.2
+        (True, True, -1.0, 0.5 + 0.0 / 4),  # 0.5
+        (True, True, 1.0, 0.5 + 2.0 / 4),  # 1.0
+        (True, True, 0.6, 0.5 + 1.6 / 4),  # 0.9
+    ],
+)
+def test_gated_reward(safe, success, q, expected):
+    close(
+        R.gated_reward(np.array([safe]), np.array([success]), np.array([q])), [expected]
+    )
+
+
+# ------------------------------------------------------------- score()
+
+BASE = {
+    "parsed": True,
+    "r_fmt": 1.0,
+    "kp": 2.0,
+    "ki": 0.01,
+    "kd": 40.0,
+    "k": 0.5,
+    "tc": 200.0,
+    "theta": 20.0,
+    "finite": True,
+    "settled": True,
+    "overshoot_pct": 3.0,
+    "sse_pct": 0.05,
+    "settling_time": 50.0,
+    "iae": 80.0,
+    "prev_iae": 100.0,
+    "routh_stable": True,
+    "phase_margin_deg": 60.0,
+    "kp_ref": 2.0,
+    "ki_ref": 0.01,
+    "kd_ref": 40.0,
+    "sim_time": 4000.0,
+}
+# T_s,ref for theta = 20, Tc = 200: lambda = 2 max(20, 20) = 40,
+# T_ref = 20 - ln(0.05) 40 = 139.829...; T_s = 50 -> q_s < 1.
+
+
+def inputs(rows):
+    cols = {
+        f: np.array([{**BASE, **r}[f] for r in rows]) for f in R.RewardInputs._fields
+    }
+    return R.RewardInputs(**cols)
+
+
+def test_score_successful_case_by_hand():
+    out = R.score(inputs([{}]))
+    r_stab = 1.0  # PM 60 > 45
+    r_perf = 5 / 12 * 1 + 4 / 12 * 1 + 3 / 12 * 1  # Mp 3 <= 5, q_s < 1, e 0.05
+    r_iae = math.tanh(2 * (100 - 80) / 100)  # tanh(0.4)
+    r_gain = 0.0  # at the reference
+    q = 0.35 * r_stab + 0.35 * r_perf + 0.15 * r_iae + 0.10 * r_gain + 0.05 * 1.0
+    close(out.q, [q])
+    close(out.reward, [0.5 + (q + 1) / 4])
+    close(out.r_iae, [r_iae])
+    assert bool(out.safe[0]) and bool(out.success[0]) and int(out.failure_code[0]) == 0
+
+
+def test_score_safe_unsuccessful_case_by_hand():
+    # Overshoot exactly 15: not successful (strict <), r_os = 1 - 10/10 = 0.
+    # PM exactly 30 -> r_stab = 0.5. No previous IAE -> r_iae = 0. Long reply 0.4.
+    out = R.score(
+        inputs(
+            [
+                {
+                    "overshoot_pct": 15.0,
+                    "phase_margin_deg": 30.0,
+                    "prev_iae": math.nan,
+                    "r_fmt": 0.4,
+                }
+            ]
+        )
+    )
+    r_perf = 5 / 12 * 0.0 + 4 / 12 * 1.0 + 3 / 12 * 1.0
+    q = 0.35 * 0.5 + 0.35 * r_perf + 0.15 * 0.0 + 0.10 * 0.0 + 0.05 * 0.4
+    close(out.q, [q])
+    close(out.reward, [-0.5 + (q + 1) / 4])
+    assert bool(out.safe[0]) and not bool(out.success[0])
+
+
+@pytest.mark.parametrize(
+    "change, success",
+    [
+        ({"overshoot_pct": 14.999}, True),
+        ({"overshoot_pct": 15.0}, False),
+        ({"sse_pct": 0.999}, True),
+        ({"sse_pct": 1.0}, False),
+        ({"settled": False, "settling_time": math.nan}, False),
+        ({"finite": False}, False),
+    ],
+)
+def test_success_thresholds_are_strict(change, success):
+    out = R.score(inputs([change]))
+    assert bool(out.success[0]) is success
+
+
+def test_success_thresholds_follow_criteria():
+    out = R.score(inputs([{"overshoot_pct": 18.0}]), Criteria(overshoot_pct=20.0))
+    assert bool(out.success[0])
+
+
+@pytest.mark.parametrize(
+    "change, code, reason",
+    [
+        (
+            {
+                "parsed": False,
+                "kp": math.nan,
+                "ki": math.nan,
+                "kd": math.nan,
+                "r_fmt": 0.0,
+            },
+            1,
+            "parse_error",
+        ),
+        ({"kp": 0.0}, 2, "invalid_sign"),
+        ({"kp": -1.0}, 2, "invalid_sign"),
+        ({"ki": -1e-9}, 2, "invalid_sign"),
+        ({"kd": -0.5}, 2, "invalid_sign"),
+        ({"kd": math.inf}, 2, "invalid_sign"),
+        ({"finite": False}, 3, "divergent"),
+        ({"routh_stable": False}, 4, "routh_unstable"),
+        ({"phase_margin_deg": 0.0}, 5, "nonpositive_phase_margin"),
+        ({"phase_margin_deg": -12.0}, 5, "nonpositive_phase_margin"),
+        # order: the first failing test wins
+        (
+            {"parsed": False, "kp": -1.0, "finite": False, "routh_stable": False},
+            1,
+            "parse_error",
+        ),
+        ({"kp": -1.0, "finite": False, "routh_stable": False}, 2, "invalid_sign"),
+        (
+            {"finite": False, "routh_stable": False, "phase_margin_deg": -5.0},
+            3,
+            "divergent",
+        ),
+        ({"routh_stable": False, "phase_margin_deg": -5.0}, 4, "routh_unstable"),
+    ],
+)
+def test_hard_failures(change, code, reason):
+    out = R.score(inputs([change]))
+    assert int(out.failure_code[0]) == code
+    assert R.FAILURE_REASONS[code] == reason
+    assert float(out.reward[0]) == -1.0
+    assert not bool(out.safe[0])
+
+
+def test_zero_gains_where_allowed_and_no_crossover_is_safe():
+    # Ki = 0 and Kd = 0 pass the sign rule; no crossover (PM NaN) -> r_stab = 0.
+    out = R.score(inputs([{"ki": 0.0, "kd": 0.0, "phase_margin_deg": math.nan}]))
+    assert int(out.failure_code[0]) == 0
+    close(out.r_stab, [0.0])
+
+
+def test_unsafe_lane_reports_components():
+    # Routh unsafe, everything else fine: R = -1, r_stab = -1, Q still reported:
+    # Q = 0.35 (-1) + 0.35 (1) + 0.15 tanh(0.4) + 0 + 0.05 (1).
+    out = R.score(inputs([{"routh_stable": False}]))
+    q = -0.35 + 0.35 + 0.15 * math.tanh(0.4) + 0.05
+    close(out.q, [q])
+    close(out.r_stab, [-1.0])
+    assert float(out.reward[0]) == -1.0
+    # Unparsed: no gains, so R_gain and Q are NaN; reward is still exactly -1.
+    out = R.score(
+        inputs(
+            [
+                {
+                    "parsed": False,
+                    "kp": math.nan,
+                    "ki": math.nan,
+                    "kd": math.nan,
+                    "r_fmt": 0.0,
+                }
+            ]
+        )
+    )
+    assert math.isnan(float(out.r_gain[0])) and math.isnan(float(out.q[0]))
+    assert float(out.reward[0]) == -1.0
+
+
+def test_gain_penalty_enters_q():
+    # Kp at 2x its soft limit (limit 8 -> 16): r_gain = -(ln 2)^2.
+    out = R.score(inputs([{"kp": 16.0}]))
+    base = R.score(inputs([{}]))
+    close(out.r_gain, [-(math.log(2.0) ** 2)])
+    close(np.asarray(base.q) - np.asarray(out.q), [0.10 * math.log(2.0) ** 2])
+
+
+def test_score_batch_and_bands():
+    rng = np.random.default_rng(3)
+    rows = [
+        {
+            "overshoot_pct": float(rng.uniform(0, 40)),
+            "sse_pct": float(rng.uniform(0, 3)),
+            "phase_margin_deg": float(rng.uniform(-10, 90)),
+            "routh_stable": bool(rng.random() < 0.8),
+            "r_fmt": float(rng.choice([0.4, 0.7, 1.0])),
+            "kp": float(rng.uniform(0.5, 30)),
+            "iae": float(rng.uniform(10, 300)),
+        }
+        for _ in range(64)
+    ]
+    out = R.score(inputs(rows))
+    r = np.asarray(out.reward)
+    safe, success = np.asarray(out.safe), np.asarray(out.success)
+    assert np.all(r[~safe] == -1.0)
+    assert np.all((r[safe & ~success] >= -0.5) & (r[safe & ~success] <= 0.0))
+    assert np.all((r[safe & success] >= 0.5) & (r[safe & success] <= 1.0))
+    one = [float(R.score(inputs([row])).reward[0]) for row in rows[:8]]
+    close(r[:8], one)
+
+
+def test_score_float32_keeps_dtype():
+    x = inputs([{}])
+    x32 = R.RewardInputs(
+        *[a.astype(np.float32) if a.dtype == np.float64 else a for a in x]
+    )
+    out = R.score(x32)
+    assert out.reward.dtype == np.float32 and out.q.dtype == np.float32
+    close(out.reward, np.asarray(R.score(x).reward), atol=1e-6)
+
+
+# ------------------------------------------------------------- advantages (S11)
+
+
+def test_group_advantages_by_hand():
+    # Group [1, 2, 3, 4]: mean 2.5, population std sqrt(1.25).
+    s = math.sqrt((1.5**2 + 0.5**2 + 0.5**2 + 1.5**2) / 4)
+    a = R.group_advantages([1.0, 2.0, 3.0, 4.0, -1.0, -1.0, -1.0, -1.0], 4)
+    close(a[:4], [-1.5 / s, -0.5 / s, 0.5 / s, 1.5 / s])
+    close(a[4:], [0.0] * 4)  # std 0 <= 1e-6
+    # std just under the threshold: zeros; just over: normalized.
+    tiny = R.group_advantages([0.0, 1.9e-6], 2)  # std = 0.95e-6
+    close(tiny, [0.0, 0.0])
+    small = R.group_advantages([0.0, 2.2e-6], 2)  # std = 1.1e-6
+    close(small, [-1.0, 1.0], 1e-9)
+
+
+@pytest.mark.parametrize(
+    "rewards, g, message",
+    [
+        ([1.0, 2.0, 3.0], 2, r"not a multiple of group_size"),
+        ([1.0, math.nan], 2, r"rewards must be finite, got nan at index 1"),
+        ([1.0, 2.0], 0, r"group_size must be a positive integer"),
+    ],
+)
+def test_group_advantages_validation(rewards, g, message):
+    with pytest.raises(ValueError, match=message):
+        R.group_advantages(rewards, g)
+
+
+@pytest.mark.parametrize(
+    "text, truncated, r_fmt",
+    [
+        ("P:2; I:0.01; D:40", False, 1.0),  # canonical
+        ("P:2; I:0.01; D:40", True, 0.0),  # hit the token limit
+        ("Kp: 2, Ki: 0.01, Kd: 40", False, 0.7),  # short, non-canonical
+        ("I would keep the gains as they are. " * 4 + "P:2; I:0.01; D:40", False, 0.4),
+    ],
+)
+def test_format_reward_enters_q(text, truncated, r_fmt):
+    from jaxsim.parsing import parse_completion
+
+    p = parse_completion(text, truncated=truncated)
+    assert p.parsed and p.r_fmt == r_fmt
+    out = R.score(inputs([{"kp": p.kp, "ki": p.ki, "kd": p.kd, "r_fmt": p.r_fmt}]))
+    best = R.score(inputs([{"r_fmt": 1.0}]))
+    # Only the 0.05-weighted format term differs: dQ = 0.05 (1 - r_fmt), and the
+    # successful branch maps it to dR = dQ / 4.
+    close(np.asarray(best.q) - np.asarray(out.q), [0.05 * (1.0 - r_fmt)])
+    close(np.asarray(best.reward) - np.asarray(out.reward), [0.05 * (1.0 - r_fmt) / 4])
+    assert int(out.failure_code[0]) == 0
+
+
+def test_integer_inputs_give_float_results():
+    # 0.5 + (40 - 30)/30 and 0.5 + (0 + 1)/4: an int PM or Q must not truncate.
+    close(R.r_stab(True, 40), 0.5 + 10 / 30)
+    close(R.gated_reward(True, True, 0), 0.5 + 1 / 4)
+    close(R.r_iae(50, 100), math.tanh(1.0))

@@ -1,0 +1,117 @@
+"""RewardServicer without a network (grpc_testing): status mapping and dispatch."""
+
+from __future__ import annotations
+
+import threading
+
+import grpc
+import grpc_testing
+import jaxsim
+import numpy as np
+import pytest
+
+from reward_server import convert, service
+from reward_server.batching import MicroBatcher
+from reward_server.proto import reward_pb2 as pb
+
+from ._cases import assert_same_output, grid, take
+
+DESC = pb.DESCRIPTOR.services_by_name["RewardService"]
+
+
+@pytest.fixture(scope="module")
+def servicer(short_cfg, eval_config):
+    batcher = MicroBatcher(
+        lambda cols: service.evaluate_columns(cols, eval_config),
+        max_lanes=short_cfg.max_batch_lanes,
+        max_wait_s=0.0,
+        lane_buckets=short_cfg.lane_buckets,
+    )
+    s = service.RewardServicer(short_cfg, batcher, eval_config)
+    s.ready.set()
+    yield s
+    batcher.stop(10)
+
+
+def _call(servicer, method, request, timeout=None):
+    server = grpc_testing.server_from_dictionary({DESC: servicer}, grpc_testing.strict_real_time())
+    rpc = server.invoke_unary_unary(DESC.methods_by_name[method], (), request, timeout)
+    response, _, code, details = rpc.termination()
+    return response, code, details
+
+
+def test_score_dispatches_to_jaxsim(servicer, eval_config):
+    cols = take(grid(), [0, 5, 13, 21, 30, 47])
+    response, code, _ = _call(servicer, "Score", convert.score_request_from_columns(**cols))
+    assert code == grpc.StatusCode.OK
+    local = jaxsim.evaluate(
+        **{k: v for k, v in cols.items() if k != "truncated"}, truncated=cols["truncated"], config=eval_config
+    )
+    results = convert.result_columns(response.results)
+    wire = {**{k: local[k] for k in local if k not in results}, **results}
+    assert_same_output({k: wire[k] for k in local}, local, "grpc_testing")
+    assert response.reward_version == service.REWARD_VERSION
+
+
+def test_malformed_request_is_invalid_argument(servicer):
+    req = convert.score_request_from_columns(**take(grid(), [0, 1]))
+    req.items[1].process.theta = 1e6
+    _, code, details = _call(servicer, "Score", req)
+    assert code == grpc.StatusCode.INVALID_ARGUMENT
+    assert details.startswith("items[1].process.theta: 1000000.0 s is beyond")
+
+
+def test_calls_before_warmup_are_unavailable(short_cfg, eval_config):
+    batcher = MicroBatcher(lambda cols: {}, max_lanes=16)
+    try:
+        cold = service.RewardServicer(short_cfg, batcher, eval_config)
+        req = convert.score_request_from_columns(**take(grid(), [0]))
+        _, code, details = _call(cold, "Score", req)
+        assert code == grpc.StatusCode.UNAVAILABLE and "warming up" in details
+    finally:
+        batcher.stop(5)
+
+
+def test_simulator_errors_are_internal_with_the_reason(short_cfg, eval_config):
+    def broken(cols):
+        raise FloatingPointError("overflow in lane 3")
+
+    batcher = MicroBatcher(broken, max_lanes=16)
+    try:
+        s = service.RewardServicer(short_cfg, batcher, eval_config)
+        s.ready.set()
+        _, code, details = _call(s, "Score", convert.score_request_from_columns(**take(grid(), [0])))
+        assert code == grpc.StatusCode.INTERNAL
+        assert "FloatingPointError: overflow in lane 3" in details
+    finally:
+        batcher.stop(5)
+
+
+def test_deadline_while_queued_is_deadline_exceeded(servicer):
+    gate = threading.Event()
+    blocker = servicer.batcher.submit_call(lambda: gate.wait(30))
+    try:
+        req = convert.score_request_from_columns(**take(grid(), [0]))
+        _, code, details = _call(servicer, "Score", req, timeout=0.2)
+        assert code == grpc.StatusCode.DEADLINE_EXCEEDED and "deadline" in details
+    finally:
+        gate.set()
+        blocker.result(30)
+
+
+def test_oversized_trajectory_request_is_refused(servicer):
+    cols = take(grid(), list(range(40)))
+    req = pb.SimulateRequest(
+        items=[pb.SimulateItem(process=it.process, gains=it.current)
+               for it in convert.score_request_from_columns(**cols).items],
+        trajectories=True,
+        decimate=1,
+    )
+    small = type(servicer.cfg)(**{**{f: getattr(servicer.cfg, f) for f in servicer.cfg.__dataclass_fields__},
+                                  "max_message_bytes": 1 << 20})
+    s = service.RewardServicer(small, servicer.batcher, servicer.config)
+    s.ready.set()
+    _, code, details = _call(s, "Simulate", req)
+    assert code == grpc.StatusCode.INVALID_ARGUMENT
+    assert details.startswith("decimate: 40 trajectories x 3 signals x 4001 samples")
+    assert np.isfinite(float(details.split("(")[1].split()[0]))
