@@ -403,7 +403,7 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
     rb = _bucketed(lambda x: _reward.score(x, config.criteria), inputs, n, config.lane_buckets)
     reasons = np.array([_reward.FAILURE_REASONS[int(c)] for c in rb.failure_code], dtype=object)
     for err in row_errors:
-        reasons[err.row] = f"invalid_input: {err}"
+        reasons[err.row] = f"invalid_input: column {err.column!r}: {err.message}"
 
     def nan_bad(a):
         a = np.asarray(a, np.float64).copy()

@@ -70,13 +70,13 @@ def plants_from_columns(system, k, t, tau1, tau2, theta):
             errors.append(RowError(row, name, "missing value"))
             return False
         if not np.isfinite(value):
-            errors.append(RowError(row, name, f"must be finite, got {value!r}"))
+            errors.append(RowError(row, name, f"must be finite, got {float(value)!r}"))
             return False
         if positive and not value > 0:
-            errors.append(RowError(row, name, f"must be > 0, got {value!r}"))
+            errors.append(RowError(row, name, f"must be > 0, got {float(value)!r}"))
             return False
         if not positive and value < 0:
-            errors.append(RowError(row, name, f"must be >= 0, got {value!r}"))
+            errors.append(RowError(row, name, f"must be >= 0, got {float(value)!r}"))
             return False
         return True
 

@@ -207,20 +207,7 @@ class _ClientBase:
     @staticmethod
     def _score_output(response: pb.ScoreResponse, inputs: dict[str, Any]) -> dict[str, np.ndarray]:
         results = convert.result_columns(response.results)
-        cols = convert.output_columns("prev_iae" in inputs, "completion" in inputs)
-        return {name: inputs[name] if name in inputs else results[name] for name in cols}
-
-    @staticmethod
-    def _score_inputs(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion):
-        inputs: dict[str, Any] = {"system": np.asarray(system, dtype=object)}
-        for name, v in (("k", k), ("t", t), ("tau1", tau1), ("tau2", tau2), ("theta", theta),
-                        ("kp", kp), ("ki", ki), ("kd", kd)):
-            inputs[name] = np.asarray(v, dtype=np.float64)
-        if prev_iae is not None:
-            inputs["prev_iae"] = np.asarray(prev_iae, dtype=np.float64)
-        if completion is not None:
-            inputs["completion"] = np.asarray(completion, dtype=object)
-        return inputs
+        return {**inputs, **results}
 
     @staticmethod
     def _simulate_request(system, k, t, tau1, tau2, theta, kp, ki, kd, trajectories, decimate):
@@ -326,7 +313,7 @@ class RewardClient(_ClientBase):
             truncated=truncated, group_id=group_id,
         )
         response = self.score_request(request, timeout)
-        inputs = self._score_inputs(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion)
+        inputs = convert.echo_inputs(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion, truncated)
         return self._score_output(response, inputs)
 
     def simulate(
@@ -441,7 +428,7 @@ class AsyncRewardClient(_ClientBase):
             truncated=truncated, group_id=group_id,
         )
         response = await self.score_request(request, timeout)
-        inputs = self._score_inputs(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion)
+        inputs = convert.echo_inputs(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion, truncated)
         return self._score_output(response, inputs)
 
     async def simulate(

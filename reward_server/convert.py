@@ -25,7 +25,7 @@ REWARD_VERSION = "pidtune-reward-v1"
 """Version of the reward definition (S5) this package was built against."""
 
 INPUT_COLUMNS = ("system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd")
-OPTIONAL_INPUT_COLUMNS = ("prev_iae", "completion")
+OPTIONAL_INPUT_COLUMNS = ("prev_iae", "completion", "truncated")
 
 # Output columns of jaxsim.evaluate after the echoed inputs, in order, with the wire
 # message that carries each one. Kept here (not imported from jaxsim) so that the client
@@ -70,14 +70,14 @@ STR_COLUMNS = frozenset({"failure_reason"})
 SYSTEMS = {"fopdt": pb.PROCESS_TYPE_FOPDT, "sopdt": pb.PROCESS_TYPE_SOPDT}
 
 
-def output_columns(has_prev_iae: bool, has_completion: bool) -> tuple[str, ...]:
-    """The keys of ``jaxsim.evaluate``'s output, in order, for the given optional inputs."""
-    cols = list(INPUT_COLUMNS)
-    if has_prev_iae:
-        cols.append("prev_iae")
-    if has_completion:
-        cols.append("completion")
-    return (*cols, *METRIC_COLUMNS)
+def output_columns(
+    has_prev_iae: bool, has_completion: bool, has_truncated: bool = False
+) -> tuple[str, ...]:
+    """The keys of ``jaxsim.evaluate``'s output, in order: the inputs, the optional
+    inputs that were given (echoed right after them), then the results."""
+    given = {"prev_iae": has_prev_iae, "completion": has_completion, "truncated": has_truncated}
+    optional = [name for name in OPTIONAL_INPUT_COLUMNS if given[name]]
+    return (*INPUT_COLUMNS, *optional, *METRIC_COLUMNS)
 
 
 class RequestError(ValueError):
@@ -103,7 +103,64 @@ class Limits:
 # --------------------------------------------------------------------------- client
 
 
+def as_bool(v: Any) -> bool:
+    """A truncation flag as jaxsim reads it (None/NaN/""/"false"/"0" are False)."""
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return False
+    if isinstance(v, str):
+        s = v.strip().lower()
+        if s in ("", "0", "false", "no", "n", "f"):
+            return False
+        if s in ("1", "true", "yes", "y", "t"):
+            return True
+        raise ValueError(f"not a boolean: {v!r}")
+    return bool(v)
+
+
+def echo_numbers(values: Any, n: int) -> np.ndarray:
+    """An input column as ``jaxsim.evaluate`` echoes it (None -> NaN, dtype kept)."""
+    if values is None:
+        return np.full(n, np.nan)
+    arr = np.asarray(values).reshape(-1)
+    if arr.dtype == object:
+        try:
+            return np.array(
+                [np.nan if v is None or (isinstance(v, str) and not v.strip()) else float(v) for v in arr]
+            )
+        except (TypeError, ValueError):
+            return arr
+    return arr
+
+
+def echo_inputs(
+    system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, completion=None, truncated=None
+) -> dict[str, np.ndarray]:
+    """The input columns of ``jaxsim.evaluate``'s output, built the way it builds them."""
+    system_col = np.asarray(system, dtype=object).reshape(-1)
+    n = system_col.shape[0]
+    out = {"system": system_col}
+    for name, v in (("k", k), ("t", t), ("tau1", tau1), ("tau2", tau2), ("theta", theta),
+                    ("kp", kp), ("ki", ki), ("kd", kd)):
+        out[name] = echo_numbers(v, n)
+    if prev_iae is not None:
+        out["prev_iae"] = echo_numbers(prev_iae, n)
+    if completion is not None:
+        out["completion"] = np.asarray(completion, dtype=object).reshape(-1)
+    if truncated is not None:
+        out["truncated"] = np.asarray(
+            [as_bool(v) for v in np.asarray(truncated, dtype=object).reshape(-1)], dtype=bool
+        )
+    return out
+
+
 def _column(name: str, values: Any, n: int | None, dtype: Any = np.float64) -> np.ndarray:
+    if values is None:
+        if n is None:
+            raise ValueError(f"column {name!r} is missing")
+        return np.full(n, np.nan) if dtype is np.float64 else np.zeros(n, dtype=dtype)
+    if dtype is bool:
+        arr = np.asarray([as_bool(v) for v in np.asarray(values, dtype=object).reshape(-1)])
+        return _column(name, arr, n, None)
     arr = np.asarray(values, dtype=dtype)
     if arr.ndim != 1:
         raise ValueError(f"column {name!r} must be 1-D, got shape {arr.shape}")
@@ -140,7 +197,7 @@ def score_request_from_columns(
     n = len(sys_list)
     types = []
     for i, s in enumerate(sys_list):
-        code = SYSTEMS.get(s.lower())
+        code = SYSTEMS.get(s.strip().lower())
         if code is None:
             raise ValueError(f"system[{i}] = {s!r}: must be 'fopdt' or 'sopdt'")
         types.append(code)
@@ -162,9 +219,7 @@ def score_request_from_columns(
     comp = None if completion is None else list(np.asarray(completion, dtype=object))
     if comp is not None and len(comp) != n:
         raise ValueError(f"column 'completion' has {len(comp)} rows, expected {n}")
-    trunc = (
-        [False] * n if truncated is None else _column("truncated", truncated, n, bool).tolist()
-    )
+    trunc = _column("truncated", truncated, n, bool).tolist()
     if group_id is not None and len(group_id) != n:
         raise ValueError(f"column 'group_id' has {len(group_id)} rows, expected {n}")
 
@@ -183,7 +238,7 @@ def score_request_from_columns(
         if group_id is not None:
             item.group_id = str(group_id[i])
         text = None if comp is None else comp[i]
-        if text is None or (isinstance(text, float) and math.isnan(text)):
+        if not isinstance(text, str):  # jaxsim scores non-text rows from kp/ki/kd
             item.gains.CopyFrom(current)
         else:
             item.completion.text = str(text)

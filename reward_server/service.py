@@ -20,14 +20,14 @@ import numpy as np
 from jaxsim.config import Criteria, SimConfig
 
 from reward_server import convert
-from reward_server.batching import JobDropped, MicroBatcher, padded_size
+from reward_server.batching import JobDropped, MicroBatcher
 from reward_server.config import ServerConfig
 from reward_server.proto import reward_pb2 as pb, reward_pb2_grpc as pb_grpc
 
 log = logging.getLogger(__name__)
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["RewardService"].full_name
-REWARD_VERSION = getattr(jaxsim, "REWARD_VERSION", convert.REWARD_VERSION)
+REWARD_VERSION = jaxsim.REWARD_VERSION
 
 
 def eval_config(cfg: ServerConfig) -> jaxsim.EvalConfig:
@@ -51,6 +51,10 @@ def settings_messages(config: jaxsim.EvalConfig) -> tuple[pb.SimSettings, pb.Cri
             y_bound=sim.y_bound,
             dtype=config.dtype,
             max_theta=float(config.max_theta) if config.max_theta is not None else math.nan,
+            features=config.features,
+            sample_interval=config.sample_interval or 0.0,
+            n_grid=config.n_grid,
+            n_bisect=config.n_bisect,
         ),
         pb.CriteriaSettings(
             **{f.name: getattr(crit, f.name) for f in pb.CriteriaSettings.DESCRIPTOR.fields}
@@ -250,17 +254,9 @@ class RewardServicer(pb_grpc.RewardServiceServicer):
             )
 
     def _trajectories(self, cols: dict[str, Any], decimate: int):
-        """y/u/e of every row, padded to a lane bucket so no new shape is compiled."""
-        n = len(cols["k"])
-        size = padded_size(n, self.config.lane_buckets)
+        """y/u/e of every row (jaxsim pads to the lane buckets itself)."""
         keys = ("system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd")
-        padded = {
-            key: np.concatenate([np.asarray(cols[key]), np.repeat(np.asarray(cols[key])[:1], size - n)])
-            for key in keys
-        }
         tr = jaxsim.simulate_trajectories(
-            *(padded[key] for key in keys), config=self.config.sim, decimate=decimate
+            *(cols[key] for key in keys), config=self.config, decimate=decimate
         )
-        return np.asarray(tr.time), {
-            name: np.asarray(getattr(tr, name))[:n] for name in ("y", "u", "e")
-        }
+        return np.asarray(tr.time), {name: np.asarray(getattr(tr, name)) for name in ("y", "u", "e")}

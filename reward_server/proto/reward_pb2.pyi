@@ -163,20 +163,28 @@ class ScoreResult(_message.Message):
     def __init__(self, reward: _Optional[float] = ..., components: _Optional[_Union[RewardComponents, _Mapping]] = ..., parsed: _Optional[_Union[Gains, _Mapping]] = ..., metrics: _Optional[_Union[Metrics, _Mapping]] = ..., stability: _Optional[_Union[Stability, _Mapping]] = ..., success: bool = ..., safe: bool = ..., status: _Optional[_Union[ItemStatus, str]] = ..., failure_reason: _Optional[str] = ..., group_id: _Optional[str] = ...) -> None: ...
 
 class SimSettings(_message.Message):
-    __slots__ = ("sim_time", "n_samples", "setpoint", "y_bound", "dtype", "max_theta")
+    __slots__ = ("sim_time", "n_samples", "setpoint", "y_bound", "dtype", "max_theta", "features", "sample_interval", "n_grid", "n_bisect")
     SIM_TIME_FIELD_NUMBER: _ClassVar[int]
     N_SAMPLES_FIELD_NUMBER: _ClassVar[int]
     SETPOINT_FIELD_NUMBER: _ClassVar[int]
     Y_BOUND_FIELD_NUMBER: _ClassVar[int]
     DTYPE_FIELD_NUMBER: _ClassVar[int]
     MAX_THETA_FIELD_NUMBER: _ClassVar[int]
+    FEATURES_FIELD_NUMBER: _ClassVar[int]
+    SAMPLE_INTERVAL_FIELD_NUMBER: _ClassVar[int]
+    N_GRID_FIELD_NUMBER: _ClassVar[int]
+    N_BISECT_FIELD_NUMBER: _ClassVar[int]
     sim_time: float
     n_samples: int
     setpoint: float
     y_bound: float
     dtype: str
     max_theta: float
-    def __init__(self, sim_time: _Optional[float] = ..., n_samples: _Optional[int] = ..., setpoint: _Optional[float] = ..., y_bound: _Optional[float] = ..., dtype: _Optional[str] = ..., max_theta: _Optional[float] = ...) -> None: ...
+    features: bool
+    sample_interval: float
+    n_grid: int
+    n_bisect: int
+    def __init__(self, sim_time: _Optional[float] = ..., n_samples: _Optional[int] = ..., setpoint: _Optional[float] = ..., y_bound: _Optional[float] = ..., dtype: _Optional[str] = ..., max_theta: _Optional[float] = ..., features: bool = ..., sample_interval: _Optional[float] = ..., n_grid: _Optional[int] = ..., n_bisect: _Optional[int] = ...) -> None: ...
 
 class CriteriaSettings(_message.Message):
     __slots__ = ("overshoot_pct", "sse_pct", "band", "tail_samples", "peak_prominence", "t63_level")

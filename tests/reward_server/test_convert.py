@@ -161,9 +161,20 @@ def test_score_response_round_trip_keeps_values_and_dtypes():
 
 def test_output_columns_match_jaxsim():
     jaxsim = pytest.importorskip("jaxsim")
-    for prev, comp in [(False, False), (True, False), (False, True), (True, True)]:
-        expected = [
-            c for c in jaxsim.OUTPUT_COLUMNS
-            if not (c == "prev_iae" and not prev) and not (c == "completion" and not comp)
-        ]
-        assert list(convert.output_columns(prev, comp)) == expected
+    assert convert.INPUT_COLUMNS + convert.METRIC_COLUMNS == tuple(jaxsim.OUTPUT_COLUMNS)
+    assert convert.REWARD_VERSION == jaxsim.REWARD_VERSION
+    from jaxsim import evaluate as ev
+
+    assert convert.OPTIONAL_INPUT_COLUMNS == ev.OPTIONAL_INPUT_COLUMNS
+    assert convert.METRIC_COLUMNS == ev.RESULT_COLUMNS
+
+
+def test_echoed_inputs_are_built_like_jaxsim():
+    cols = _columns()
+    echoed = convert.echo_inputs(**{**cols, "k": [1, 2, 3, 4], "t": None}, prev_iae=[None, 1.0, "", 2],
+                                 completion=["a", None, "b", None], truncated=[True, None, "false", 0])
+    assert echoed["system"].dtype == object and echoed["k"].dtype == np.int64
+    assert np.isnan(echoed["t"]).all()
+    np.testing.assert_array_equal(echoed["prev_iae"], [np.nan, 1.0, np.nan, 2.0])
+    assert echoed["truncated"].tolist() == [True, False, False, False]
+    assert list(echoed) == list(convert.INPUT_COLUMNS) + ["prev_iae", "completion", "truncated"]
