@@ -77,7 +77,9 @@ class SimSettings:
     n_samples: int = 40001
 
     def eval_config(self):
-        return jaxsim.EvalConfig(sim=SimConfig(sim_time=self.sim_time, n_samples=self.n_samples))
+        # max_theta fixes the delay buffer, so every screening pass reuses the same kernels
+        return jaxsim.EvalConfig(sim=SimConfig(sim_time=self.sim_time, n_samples=self.n_samples),
+                                 max_theta=THETA_RANGE[1])
 
 
 def severity_of(ratio: float) -> str:

@@ -27,7 +27,7 @@ import numpy as np
 from . import metrics as _metrics
 from . import parsing as _parsing
 from . import reward as _reward
-from . import simulate as _sim
+from . import kernel as _sim
 from . import stability as _stability
 from . import tuning as _tuning
 from .config import Criteria, SimConfig
@@ -138,9 +138,12 @@ def _runner(cfg: _sim.KernelConfig, n_dev: int, record: bool):
     if n_dev == 1:
         return jax.jit(lambda c: kernel(c, cfg))
     mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:n_dev]), ("lanes",))
-    spec = jax.sharding.PartitionSpec("lanes")
-    mapped = jax.shard_map(lambda c: kernel(c, cfg), mesh=mesh, in_specs=spec,
-                           out_specs=spec, check_vma=False)
+    P = jax.sharding.PartitionSpec
+    # Per-lane vectors split on their only axis; [chunk, lanes] tables on the last.
+    in_specs = _sim.LaneCoeffs(*(P(None, "lanes") if name in _sim.TABLE_FIELDS else P("lanes")
+                                 for name in _sim.LaneCoeffs._fields))
+    mapped = jax.shard_map(lambda c: kernel(c, cfg), mesh=mesh, in_specs=(in_specs,),
+                           out_specs=P("lanes"), check_vma=False)
     return jax.jit(mapped)
 
 
@@ -179,7 +182,7 @@ def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, record: boo
             size = _bucket(len(idx), config.lane_buckets)
             size = -(-size // n_dev) * n_dev
             coeffs = _sim.lane_coeffs(_padded(plants, idx, size), _padded(gains, idx, size),
-                                      config.sim, dtype)
+                                      config.sim, dtype, cfg.chunk)
             out = _runner(cfg, n_dev, record)(coeffs)
             yield idx, jax.tree.map(lambda a: np.asarray(a)[: len(idx)], out)
             if on_block is not None:

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import simulate as _sim
+from . import kernel as _sim
 from .config import Criteria, SimConfig
 
 

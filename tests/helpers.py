@@ -8,7 +8,6 @@ index (n-1) - theta/dt, linear interpolation, zero before the history exists).
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import scipy.signal
@@ -38,19 +37,21 @@ def reference_simulate(system, k, t, tau1, tau2, theta, kp, ki, kd, *,
     u[:, 0] = kp * e[:, 0]
     delay_steps = theta / dt
     alive = np.ones(lanes, dtype=bool)
+    rows = np.arange(lanes)
     with np.errstate(all="ignore"):
         for step in range(1, n):
+            # Fractional index into the control history, as S2 states it.
             x = (step - 1) - delay_steps
-            ud = np.zeros(lanes)
-            for lane in range(lanes):
-                xl = x[lane]
-                if xl < 0:
-                    ud[lane] = 0.0
-                else:
-                    i0 = int(math.floor(xl))
-                    i1 = min(i0 + 1, step - 1)
-                    frac = xl - i0
-                    ud[lane] = u[lane, i0] * (1.0 - frac) + u[lane, i1] * frac
+            available = x >= 0
+            xs = np.where(available, x, 0.0)
+            i0 = np.floor(xs).astype(np.int64)
+            i1 = np.minimum(i0 + 1, step - 1)
+            frac = xs - i0
+            # Interpolate only when frac > 0, so that an integer delay reads exactly
+            # one stored sample (0 * inf would be NaN).
+            u0_, u1_ = u[rows, i0], u[rows, i1]
+            interp = np.where(frac > 0, u0_ * (1.0 - frac) + u1_ * frac, u0_)
+            ud = np.where(available, interp, 0.0)
             y_prev = y[:, step - 1]
             y_f = y_prev + dt / np.where(sopdt, 1.0, t) * (k * ud - y_prev)
             x1_new = x1 + dt / np.where(sopdt, tau1, 1.0) * (k * ud - x1)
@@ -112,3 +113,51 @@ def reference_metrics(time, y, u, e, theta, *, r=1.0, band=0.05, tail=100,
         "control_rms": control_rms, "max": float(np.max(y)), "min": float(np.min(y)),
         "final": float(y[-1]),
     }
+
+
+# Short horizon shared by the simulator tests (dt = 0.1 s as in the paper), so that the
+# kernels compile once per test session.
+SHORT_SIM_TIME = 200.0
+SHORT_N_SAMPLES = 2001
+
+
+def random_lanes(seed: int, n: int, *, theta=None, theta_max: float = 30.0) -> dict:
+    """Seeded random FOPDT/SOPDT processes (mixed) with moderately tuned PID gains.
+
+    Columns as ``jaxsim.evaluate`` takes them: FOPDT rows carry ``t`` (tau1/tau2
+    NaN), SOPDT rows ``tau1``/``tau2`` (t NaN). Gains: Kp K in [0.3, 1.5], integral
+    time in [0.3, 1.5] Tc, derivative time in [0, 0.3] Tc.
+    """
+    rng = np.random.default_rng(seed)
+    system = np.where(np.arange(n) % 2 == 0, "fopdt", "sopdt")
+    sopdt = system == "sopdt"
+    k = rng.uniform(0.3, 2.5, n)
+    t = np.where(sopdt, np.nan, rng.uniform(5.0, 60.0, n))
+    tau1 = np.where(sopdt, rng.uniform(2.0, 40.0, n), np.nan)
+    tau2 = np.where(sopdt, rng.uniform(1.0, 30.0, n), np.nan)
+    tc = np.where(sopdt, tau1 + tau2, t)
+    th = rng.uniform(0.0, theta_max, n) if theta is None else np.asarray(theta, np.float64)
+    kp = rng.uniform(0.3, 1.5, n) / k
+    ki = kp / (rng.uniform(0.3, 1.5, n) * tc)
+    kd = kp * rng.uniform(0.0, 0.3, n) * tc
+    return {"system": system, "k": k, "t": t, "tau1": tau1, "tau2": tau2, "theta": th,
+            "kp": kp, "ki": ki, "kd": kd}
+
+
+def concat_lanes(*parts: dict) -> dict:
+    """Row-wise concatenation of column dicts."""
+    return {name: np.concatenate([np.asarray(p[name]) for p in parts]) for name in parts[0]}
+
+
+def take_lanes(cols: dict, rows) -> dict:
+    return {name: np.asarray(v)[rows] for name, v in cols.items()}
+
+
+def reference_columns(cols: dict, **kwargs) -> dict:
+    """``reference_simulate`` on a column dict (NaN t/tau replaced for the unused branch)."""
+    sopdt = np.asarray(cols["system"]) == "sopdt"
+    t = np.where(sopdt, 1.0, cols["t"])
+    tau1 = np.where(sopdt, cols["tau1"], 1.0)
+    tau2 = np.where(sopdt, cols["tau2"], 1.0)
+    return reference_simulate(cols["system"], cols["k"], t, tau1, tau2, cols["theta"],
+                              cols["kp"], cols["ki"], cols["kd"], **kwargs)

@@ -64,6 +64,10 @@ def grid() -> dict[str, object]:
             truncated = comp is not None and (p_i + g_i) % 3 == 0
             prev = np.nan if (p_i + g_i) % 4 == 0 else 5.0 + 3 * g_i
             rows.append((*plant, *gains, prev, comp, truncated))
+    # Loops whose simulation stays bounded over the short horizon although they are
+    # unstable: reached only by the Routh gate (Padé) or the exact-delay margin.
+    rows.append(("fopdt", 1.0, 2000.0, np.nan, np.nan, 200.0, 25.0, 0.0, 0.0, 10.0, None, False))
+    rows.append(("fopdt", 1.0, 50.0, np.nan, np.nan, 20.0, 4.716341116036566, 0.0, 0.0, 10.0, None, False))
     cols = list(zip(*rows))
     names = ("system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd")
     out: dict[str, object] = {n: np.asarray(c, dtype=object if n == "system" else np.float64)

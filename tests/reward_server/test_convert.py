@@ -163,7 +163,9 @@ def test_output_columns_match_jaxsim():
     jaxsim = pytest.importorskip("jaxsim")
     assert convert.INPUT_COLUMNS + convert.METRIC_COLUMNS == tuple(jaxsim.OUTPUT_COLUMNS)
     assert convert.REWARD_VERSION == jaxsim.REWARD_VERSION
-    from jaxsim import evaluate as ev
+    import importlib
+
+    ev = importlib.import_module("jaxsim.evaluate")
 
     assert convert.OPTIONAL_INPUT_COLUMNS == ev.OPTIONAL_INPUT_COLUMNS
     assert convert.METRIC_COLUMNS == ev.RESULT_COLUMNS

@@ -1,4 +1,4 @@
-"""Batched Euler simulation of the PID loop of S2, as one ``lax.scan`` over time.
+"""The simulation kernel: batched Euler simulation of the PID loop of S2, as one ``lax.scan`` over time.
 
 The loop (S2, eq. S5-S8), for n = 1..N-1 with dt = sim_time / (N-1)::
 
@@ -74,6 +74,9 @@ class LaneCoeffs(NamedTuple):
     k_theta: jax.Array  # [lanes], int32: first sample index k with k dt >= θ
 
 
+TABLE_FIELDS: tuple[str, ...] = ()  # LaneCoeffs fields shaped [chunk, lanes] (none)
+
+
 class LoopState(NamedTuple):
     """Plant and controller state after the last sample (y, e, u frozen once invalid)."""
 
@@ -130,8 +133,11 @@ def step(c: LaneCoeffs, x1, y, integral, y_prev, ud, sim: SimConfig):
     return x1, y_new, integral, u
 
 
-def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype) -> LaneCoeffs:
-    """Host-side precomputation in float64 (reciprocals, lag, weights), then cast."""
+def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype, chunk: int | None = None) -> LaneCoeffs:
+    """Host-side precomputation in float64 (reciprocals, lag, weights), then cast.
+
+    ``chunk`` is accepted for interface stability; the coefficients do not depend on it.
+    """
     dt = sim.dt
     theta = np.asarray(plants.theta, np.float64)
     delay = theta / dt
