@@ -78,8 +78,9 @@ class SimSettings:
 
     def eval_config(self):
         # max_theta fixes the delay buffer, so every screening pass reuses the same kernels
+        # and two lane buckets keep the number of compiled kernels small.
         return jaxsim.EvalConfig(sim=SimConfig(sim_time=self.sim_time, n_samples=self.n_samples),
-                                 max_theta=THETA_RANGE[1])
+                                 max_theta=THETA_RANGE[1], lane_buckets=(256, 4096))
 
 
 def severity_of(ratio: float) -> str:
@@ -226,7 +227,6 @@ def generate(
                 procs[i] = draw(i, True)
         relax = attempt % max_passes >= max_passes - 2
         imc = _imc(system, [procs[i] for i in todo])
-        imc_out = _evaluate(system, [procs[i] for i in todo], imc, config)
         rows, meta = [], []
         for j, i in enumerate(todo):
             for _ in range(candidates):
@@ -235,7 +235,12 @@ def generate(
                               for m, name in enumerate(("kp", "ki", "kd"))])
                 rows.append(g)
                 meta.append((j, i))
-        out = _evaluate(system, [procs[i] for _, i in meta], np.array(rows), config)
+        # One batched simulation per pass: the IMC references, then every candidate.
+        both = _evaluate(system, [procs[i] for i in todo] + [procs[i] for _, i in meta],
+                         np.concatenate([imc, np.array(rows)]), config)
+        k0 = len(todo)
+        imc_out = {key: v[:k0] for key, v in both.items()}
+        out = {key: v[k0:] for key, v in both.items()}
         for r, (j, i) in enumerate(meta):
             if i in accepted or not out["finite"][r] or out["success"][r]:
                 continue

@@ -72,7 +72,11 @@ def simulate(k, tau1, tau2, theta, kp, ki, kd, *, sim: SimConfig = SimConfig(),
     Returns:
       :class:`LaneMetrics` of JAX scalars.
     """
-    dtype = jnp.result_type(float)
+    # Dtype follows the inputs (float32 stays float32 under x64); the default float
+    # only when no input is floating.
+    dtype = jnp.result_type(k, tau1, tau2, theta, kp, ki, kd)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
     args = [jnp.asarray(a, dtype) for a in (k, tau1, tau2, theta, kp, ki, kd)]
     c = _coeffs(*args, sim)
     max_lag = int(np.ceil(max_theta / sim.dt))
@@ -88,10 +92,11 @@ def simulate(k, tau1, tau2, theta, kp, ki, kd, *, sim: SimConfig = SimConfig(),
         iae=acc.abs_e[0] * dt,
         overshoot_pct=jnp.maximum(0.0, (acc.y_max[0] - r) / r) * 100.0,
         sse_pct=jnp.abs(acc.tail[0] / m - r) / abs(r) * 100.0,
-        settling_time=jnp.where(settled, (acc.last_outside[0] + 1) * dt, jnp.nan),
+        settling_time=jnp.where(settled, ((acc.last_outside[0] + 1) * dt).astype(dtype), jnp.nan),
         settled=settled,
         crossings=acc.crossings[0],
-        t63=jnp.where(reached, jnp.maximum(0.0, acc.t63_index[0] * dt - args[3]), jnp.nan),
+        t63=jnp.where(reached, jnp.maximum(0.0, (acc.t63_index[0] * dt).astype(dtype) - args[3]),
+                      jnp.nan),
         control_rms=jnp.sqrt(acc.u_sq[0] / n),
         y_max=acc.y_max[0],
         y_final=final.y[0],

@@ -95,18 +95,183 @@ def round6(x) -> np.ndarray:
 
 
 def generate_pool(kind: str, n_fopdt: int, n_sopdt: int, exclude: list, min_distance: float, sim_time: float,
-                  n_samples: int, seeds: tuple[int, int] | None = None, candidates: int = 4) -> list:
-    """Cases of one pool from the benchmark's case generator, apart from ``exclude``."""
+                  n_samples: int, seeds: tuple[int, int] | None = None, candidates: int = 4,
+                  chunk: int = 2000, log: list | None = None) -> list:
+    """Cases of one pool from the benchmark's case generator, apart from ``exclude``.
+
+    Large pools are generated in chunks of ``chunk`` cases (chunk j of a class uses seed
+    ``seed + 100_000 * j``), each an independent stratified draw; a chunk whose rarest
+    slots find no accepted controller is redrawn with the next seed and four times the
+    candidates, so one hard slot never loses the whole pool. ``log`` receives one entry
+    per chunk with the seed and candidates that produced it.
+    """
     from benchmark import generator
 
     seeds = seeds or SEEDS[kind]
     settings = generator.SimSettings(sim_time, n_samples)
     out = []
     for system, n, seed in (("fopdt", n_fopdt, seeds[0]), ("sopdt", n_sopdt, seeds[1])):
-        if n > 0:
-            out += generator.generate(system, n, seed, exclude=exclude, min_distance=min_distance,
-                                      candidates=candidates, sim=settings, id_prefix=f"{kind}_{system}_")
+        for j, start in enumerate(range(0, n, chunk)):
+            size = min(chunk, n - start)
+            prefix = f"{kind}_{system}_{j:02d}_" if n > chunk else f"{kind}_{system}_"
+            for retry, factor in enumerate((1, 4, 4, 16)):
+                chunk_seed = seed + 100_000 * j + retry
+                try:
+                    out += generator.generate(system, size, chunk_seed, exclude=exclude,
+                                              min_distance=min_distance, candidates=candidates * factor,
+                                              sim=settings, id_prefix=prefix)
+                except RuntimeError as err:
+                    if retry == 3:
+                        raise
+                    print(f"{kind} {system} chunk {j} (seed {chunk_seed}): {err}; redrawing", flush=True)
+                    continue
+                if log is not None:
+                    log.append({"system": system, "chunk": j, "cases": size, "seed": chunk_seed,
+                                "candidates": candidates * factor})
+                break
     return out
+
+
+THETA_RANGE = (1.0, 200.0)
+PROCESS_RANGES = {"fopdt": ((0.2, 0.9), (100.0, 600.0)), "sopdt": ((0.1, 3.0), (10.0, 100.0), (0.1, 1.0))}
+RHO_BANDS = ((0.0, 0.05), (0.05, 0.2), (0.2, 0.5), (0.5, 0.8))
+BAND_WEIGHTS = (0.4, 0.3, 0.2, 0.1)
+SEVERITY_WEIGHTS = {"mild": 0.3, "moderate": 0.5, "severe": 0.2}
+
+
+def _draw_processes(system: str, m: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """m processes over the S3.1 ranges (uniform), theta from a rho band drawn 4:3:2:1."""
+    from scipy.stats import qmc
+
+    r = PROCESS_RANGES[system]
+    u = qmc.LatinHypercube(d=len(r) + 1, seed=rng).random(m)
+    k = r[0][0] + u[:, 0] * (r[0][1] - r[0][0])
+    if system == "fopdt":
+        t = r[1][0] + u[:, 1] * (r[1][1] - r[1][0])
+        tau1 = tau2 = np.full(m, np.nan)
+        tc = t
+    else:
+        slow = r[1][0] + u[:, 1] * (r[1][1] - r[1][0])
+        tau1, tau2, t = round6((r[2][0] + u[:, 2] * (r[2][1] - r[2][0])) * slow), round6(slow), np.full(m, np.nan)
+        tc = tau1 + tau2
+    band = rng.choice(len(RHO_BANDS), size=m, p=BAND_WEIGHTS)
+    lo = np.maximum(np.array([RHO_BANDS[b][0] for b in band]), THETA_RANGE[0] / tc)
+    hi = np.minimum(np.array([RHO_BANDS[b][1] for b in band]), THETA_RANGE[1] / tc)
+    rho = lo + u[:, -1] * np.maximum(hi - lo, 0.0)
+    theta = np.array([float(f"{x:.4g}") for x in rho * tc])
+    ok = (hi > lo) & (theta >= THETA_RANGE[0]) & (theta <= THETA_RANGE[1])
+    return {"system": np.array([system] * m), "k": round6(k), "t": round6(t), "tau1": tau1, "tau2": tau2,
+            "theta": theta, "ok": ok}
+
+
+def _fault_factors(generator, fault: str, severity: str, rng: np.random.Generator) -> dict[str, float]:
+    """Multiplicative gain factors of one fault pattern (the generator's tables, S6)."""
+    up, down = generator.FACTOR_RANGES[severity]
+    out = {}
+    for g, direction in generator.FAULT_GAINS[fault].items():
+        lo, hi = up if direction > 0 else down
+        out[g] = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+        if fault == "i_low_or_off" and severity != "mild" and rng.random() < generator.OFF_PROBABILITY:
+            out[g] = 0.0
+    return out
+
+
+def sample_cases(system: str, n: int, seed: int, exclude: list, min_distance: float, config,
+                 kind: str = "train", oversample: float = 1.5, max_rounds: int = 20):
+    """Training cases by the S6 recipe without its per-slot schedule, tolerant of hard draws.
+
+    Processes by Latin hypercube over the S3.1 ranges with the 4:3:2:1 relative-delay
+    bands; the initial controller is the balanced IMC controller perturbed by one of the
+    ten fault patterns of ``benchmark.generator`` (factors from its severity ranges,
+    severity drawn 30/50/20, 6 significant digits). A candidate is kept when its process
+    is at least ``min_distance`` from every excluded case and its initial response is
+    finite, fails the acceptance criteria and has IAE >= 1.5 x the balanced IMC IAE (S6).
+    Rounds of over-sampled, batched candidates continue until ``n`` are kept.
+
+    Returns:
+      (cases, out_init, out_imc): the cases and the ``jaxsim.evaluate`` outputs of their
+      initial and balanced-IMC controllers (row-aligned), so no case is simulated twice.
+    """
+    import jaxsim
+    from benchmark import generator
+    from benchmark.cases import Case, nearest_distance, normalise_process, process_coordinates
+
+    rng = np.random.default_rng(seed)
+    ex_coords = process_coordinates(list(exclude), system)
+    ex_hashes = {c.case_hash for c in exclude}
+    severities = list(SEVERITY_WEIGHTS)
+    kept_cases: list = []
+    kept_init: list[dict] = []
+    kept_imc: list[dict] = []
+    for _ in range(max_rounds):
+        need = n - len(kept_cases)
+        if need <= 0:
+            break
+        m = max(int(need * oversample) + 8, 16)
+        p = _draw_processes(system, m, rng)
+        raw = (np.stack([p["k"], p["t"], p["theta"]], 1) if system == "fopdt" else
+               np.stack([p["k"], np.maximum(p["tau1"], p["tau2"]),
+                         np.minimum(p["tau1"], p["tau2"]) / np.maximum(p["tau1"], p["tau2"]), p["theta"]], 1))
+        far = nearest_distance(normalise_process(np.nan_to_num(raw, nan=1.0), system), ex_coords) >= min_distance
+        idx = np.flatnonzero(p["ok"] & far)
+        proc = {c: p[c][idx] for c in ("system", "k", "t", "tau1", "tau2", "theta")}
+        imc = np.stack(jaxsim.imc_gains(proc["system"], proc["k"], proc["t"], proc["tau1"], proc["tau2"],
+                                        proc["theta"], style=STYLE, round_sig=6), axis=1)
+        faults = rng.choice(generator.FAULT_TYPES, size=len(idx))
+        sev = rng.choice(severities, size=len(idx), p=list(SEVERITY_WEIGHTS.values()))
+        init = imc.copy()
+        for r in range(len(idx)):
+            for g, f in _fault_factors(generator, str(faults[r]), str(sev[r]), rng).items():
+                init[r, ("kp", "ki", "kd").index(g)] = imc[r, ("kp", "ki", "kd").index(g)] * f
+        init = round6(init)
+        rows = np.arange(len(idx))
+        o_imc = evaluate(proc, rows, *imc.T, config)
+        o_init = evaluate(proc, rows, *init.T, config)
+        good = (o_init["finite"].astype(bool) & ~o_init["success"].astype(bool)
+                & (o_init["iae"] >= 1.5 * o_imc["iae"]) & o_imc["finite"].astype(bool))
+        for r in np.flatnonzero(good):
+            if len(kept_cases) >= n:
+                break
+            i = len(kept_cases)
+            case = Case(case_id=f"{kind}_{system}_{i + 1:06d}", system=system, k=float(proc["k"][r]),
+                        t=float(proc["t"][r]), tau1=float(proc["tau1"][r]), tau2=float(proc["tau2"][r]),
+                        theta=float(proc["theta"][r]), init_kp=float(init[r, 0]), init_ki=float(init[r, 1]),
+                        init_kd=float(init[r, 2]), imc_kp=float(imc[r, 0]), imc_ki=float(imc[r, 1]),
+                        imc_kd=float(imc[r, 2]), group=i + 1, rho=float(proc["theta"][r]) / float(
+                            proc["t"][r] if system == "fopdt" else proc["tau1"][r] + proc["tau2"][r]),
+                        fault_type=str(faults[r]),
+                        severity=generator.severity_of(float(o_init["iae"][r] / o_imc["iae"][r])))
+            if case.case_hash in ex_hashes:
+                continue
+            kept_cases.append(case)
+            kept_init.append({k: v[r] for k, v in o_init.items()})
+            kept_imc.append({k: v[r] for k, v in o_imc.items()})
+    if len(kept_cases) < n:
+        raise RuntimeError(f"sample_cases: only {len(kept_cases)} of {n} {system} cases after {max_rounds} rounds")
+
+    def stack(rows):
+        return {k: np.array([r[k] for r in rows]) for k in rows[0]}
+
+    return kept_cases, stack(kept_init), stack(kept_imc)
+
+
+def _concat(outs: list[dict]) -> dict:
+    outs = [o for o in outs if o]
+    return {k: np.concatenate([np.asarray(o[k]) for o in outs]) for k in outs[0]}
+
+
+def training_pool(kind: str, n_fopdt: int, n_sopdt: int, exclude: list, min_distance: float, config,
+                  seeds: tuple[int, int] | None = None):
+    """Both classes of a training pool from :func:`sample_cases` (FOPDT first)."""
+    seeds = seeds or SEEDS[kind]
+    cases, o_init, o_imc = [], [], []
+    for system, n, seed in (("fopdt", n_fopdt, seeds[0]), ("sopdt", n_sopdt, seeds[1])):
+        if n > 0:
+            c, a, b = sample_cases(system, n, seed, exclude, min_distance, config, kind=kind)
+            cases += c
+            o_init.append(a)
+            o_imc.append(b)
+    return cases, _concat(o_init), _concat(o_imc)
 
 
 def exclusion_report(pool: list, references: dict[str, list], min_distance: float) -> dict[str, Any]:
@@ -161,11 +326,15 @@ def _fit_demonstrations(obs, n_demos: int, tokenizer, limit: int | None) -> tupl
 
 
 def prompt_records(cases: list, config, n_demonstrations: int = 10, tokenizer=None,
-                   max_prompt_length: int | None = None) -> tuple[list[dict], dict[str, Any]]:
-    """First-turn prompts with the process and current gains as columns (GRPO and validation)."""
+                   max_prompt_length: int | None = None, out_init: dict | None = None
+                   ) -> tuple[list[dict], dict[str, Any]]:
+    """First-turn prompts with the process and current gains as columns (GRPO and validation).
+
+    ``out_init``: the evaluation of exactly these initial gains, when already at hand.
+    """
     proc = _proc_columns(cases)
     kp, ki, kd = (round6([getattr(c, f"init_{g}") for c in cases]) for g in ("kp", "ki", "kd"))
-    out = evaluate(proc, np.arange(len(cases)), kp, ki, kd, config)
+    out = out_init if out_init is not None else evaluate(proc, np.arange(len(cases)), kp, ki, kd, config)
     obs = _observations(out, len(cases))
     recs, demos = [], collections.Counter()
     for i, c in enumerate(cases):
@@ -174,7 +343,7 @@ def prompt_records(cases: list, config, n_demonstrations: int = 10, tokenizer=No
         recs.append({"id": c.case_id, "case_hash": c.case_hash, "prompt": msgs, **_process_fields(c),
                      "kp": float(kp[i]), "ki": float(ki[i]), "kd": float(kd[i]), "prev_iae": float(out["iae"][i]),
                      "initial_success": bool(out["success"][i])})
-    return recs, {"n_demonstrations": {str(k): v for k, v in sorted(demos.items())}}
+    return recs, {"demonstrations_used": {str(k): v for k, v in sorted(demos.items())}}
 
 
 # ---------------------------------------------------------------------------
@@ -193,8 +362,13 @@ def _interpolate(g0: np.ndarray, gt: np.ndarray, f: np.ndarray, eps: np.ndarray)
 
 def sft_records(cases: list, config, seed: int, feedback_fraction: float = 0.5, max_depth: int = 3,
                 n_demonstrations: int = 10, jitter_frac: float = 0.1, jitter_log: float = 0.15,
-                attempts: int = 4) -> tuple[list[dict], dict[str, Any]]:
-    """SFT chats for ``cases`` (all simulations batched); returns records and counts."""
+                attempts: int = 4, out_init: dict | None = None, out_target: dict | None = None
+                ) -> tuple[list[dict], dict[str, Any]]:
+    """SFT chats for ``cases`` (all simulations batched); returns records and counts.
+
+    ``out_init``/``out_target``: evaluations of the initial and the balanced-IMC gains when
+    already at hand (the training sampler returns them), so nothing is simulated twice.
+    """
     import jaxsim
     from benchmark.prompts import (
         PROMPT_VERSION,
@@ -210,8 +384,8 @@ def sft_records(cases: list, config, seed: int, feedback_fraction: float = 0.5, 
     gt = np.stack(round6(np.stack(jaxsim.imc_gains(proc["system"], proc["k"], proc["t"], proc["tau1"],
                                                    proc["tau2"], proc["theta"], style=STYLE, round_sig=6))), axis=1)
     everything = np.arange(n)
-    out0 = evaluate(proc, everything, *g0.T, config)
-    outt = evaluate(proc, everything, *gt.T, config)
+    out0 = out_init if out_init is not None else evaluate(proc, everything, *g0.T, config)
+    outt = out_target if out_target is not None else evaluate(proc, everything, *gt.T, config)
     stats = collections.Counter()
     keep = outt["success"].astype(bool) & ~out0["success"].astype(bool)
     stats["dropped_target_fails"] = int((~outt["success"].astype(bool)).sum())
@@ -267,7 +441,7 @@ def sft_records(cases: list, config, seed: int, feedback_fraction: float = 0.5, 
             prev_iae = float(o["iae"])
         msgs.append({"role": "assistant", "content": canonical_reply(*gt[i])})
         recs.append({
-            "id": c.case_id, "case_id": c.case_id, "case_hash": c.case_hash, "system": c.system,
+            "id": c.case_id, "case_id": c.case_id, "case_hash": c.case_hash, **_process_fields(c),
             "kind": "feedback" if depth[i] else "initial", "depth": int(depth[i]), "messages": msgs,
             "target": [float(x) for x in gt[i]], "target_iae": float(outt["iae"][i]),
             "initial": [float(x) for x in g0[i]], "initial_iae": float(out0["iae"][i]),
@@ -334,7 +508,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "cases (benchmark.cases.process_coordinates)")
     p.add_argument("--validation-cases", type=Path, default=None,
                    help="validation cases CSV to keep training pools apart from (default: OUT/validation_cases.csv)")
-    p.add_argument("--candidates", type=int, default=4,
+    p.add_argument("--sampler", choices=("generator", "train"), default=None,
+                   help="case source: benchmark.generator (default for validation) or the batched training "
+                        "sampler trainer.data.sample_cases (default for sft and grpo)")
+    p.add_argument("--candidates", type=int, default=8,
                    help="perturbed controllers screened per case and pass by the case generator")
     p.add_argument("--n-demonstrations", type=int, default=10, help="demonstrations per initial prompt")
     p.add_argument("--feedback-fraction", type=float, default=0.5, help="share of SFT chats with feedback turns")
@@ -396,29 +573,49 @@ def _tokenizer(args):
     return AutoTokenizer.from_pretrained(args.tokenizer)
 
 
+def _pool(args, kind: str, refs: dict[str, list]):
+    """(cases, out_init, out_imc, sampler log) of one pool; outs are None when not at hand."""
+    exclude = [c for r in refs.values() for c in r]
+    config = eval_config(args.sim_time, args.n_samples)
+    sampler = args.sampler or ("generator" if kind == "validation" else "train")
+    log: list = []
+    if sampler == "generator":
+        try:
+            pool = generate_pool(kind, *_counts_for(kind, args), exclude=exclude, min_distance=args.min_distance,
+                                 sim_time=args.sim_time, n_samples=args.n_samples, seeds=_seeds_for(kind, args),
+                                 candidates=args.candidates, log=log)
+            return pool, None, None, {"sampler": "benchmark.generator", "chunks": log}
+        except RuntimeError as err:  # a slot the generator cannot fill: fall back, and say so
+            print(f"{kind}: case generator failed ({err}); using the training sampler", flush=True)
+            sampler = "train (generator failed: " + str(err) + ")"
+    pool, o_init, o_imc = training_pool(kind, *_counts_for(kind, args), exclude=exclude,
+                                        min_distance=args.min_distance, config=config, seeds=_seeds_for(kind, args))
+    return pool, o_init, o_imc, {"sampler": sampler if sampler != "train" else "trainer.data.sample_cases"}
+
+
 def build_prompt_pool(args, kind: str) -> dict[str, Any]:
     from benchmark.cases import write_cases
 
     t0 = time.perf_counter()
     refs = _references(args, with_validation=kind == "grpo")
-    pool = generate_pool(kind, *_counts_for(kind, args), exclude=[c for r in refs.values() for c in r],
-                         min_distance=args.min_distance, sim_time=args.sim_time, n_samples=args.n_samples,
-                         seeds=_seeds_for(kind, args), candidates=args.candidates)
+    pool, o_init, _, sampling = _pool(args, kind, refs)
     t_pool = time.perf_counter() - t0
     report = exclusion_report(pool, refs, args.min_distance)
     if not report["ok"]:
         raise ValueError(f"{kind} pool is not apart from the other pools: {report}")
     recs, extra = prompt_records(pool, eval_config(args.sim_time, args.n_samples), args.n_demonstrations,
-                                 _tokenizer(args), args.max_prompt_length)
+                                 _tokenizer(args), args.max_prompt_length, out_init=o_init)
     name = "validation" if kind == "validation" else "grpo_prompts"
+    stem = name.split("_")[0]
     args.out.mkdir(parents=True, exist_ok=True)
-    write_cases(args.out / f"{name.split('_')[0]}_cases.csv", pool)
+    write_cases(args.out / f"{stem}_cases.csv", pool)
     write_jsonl(args.out / f"{name}.jsonl", recs)
     manifest = _common(args, kind, t0, refs, pool, report)
-    manifest.update(extra, records=len(recs), file=f"{name}.jsonl", sha256=file_sha256(args.out / f"{name}.jsonl"),
+    manifest.update(extra, sampling=sampling, records=len(recs), file=f"{name}.jsonl",
+                    sha256=file_sha256(args.out / f"{name}.jsonl"),
                     initial_success=sum(r["initial_success"] for r in recs),
                     wall_time_s={"pool": t_pool, "total": time.perf_counter() - t0})
-    _write_manifest(args.out / f"{name.split('_')[0]}_manifest.json", manifest)
+    _write_manifest(args.out / f"{stem}_manifest.json", manifest)
     return manifest
 
 
@@ -427,9 +624,7 @@ def build_sft(args) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     refs = _references(args, with_validation=True)
-    pool = generate_pool("sft", *_counts_for("sft", args), exclude=[c for r in refs.values() for c in r],
-                         min_distance=args.min_distance, sim_time=args.sim_time, n_samples=args.n_samples,
-                         seeds=_seeds_for("sft", args), candidates=args.candidates)
+    pool, o_init, o_imc, sampling = _pool(args, "sft", refs)
     t_pool = time.perf_counter() - t0
     report = exclusion_report(pool, refs, args.min_distance)
     if not report["ok"]:
@@ -437,10 +632,11 @@ def build_sft(args) -> dict[str, Any]:
     t1 = time.perf_counter()
     recs, stats = sft_records(pool, eval_config(args.sim_time, args.n_samples), seed=_seeds_for("sft", args)[0],
                               feedback_fraction=args.feedback_fraction, max_depth=args.max_depth,
-                              n_demonstrations=args.n_demonstrations)
+                              n_demonstrations=args.n_demonstrations, out_init=o_init, out_target=o_imc)
     t_chats = time.perf_counter() - t1
     preflight = None
     tok = _tokenizer(args)
+    t2 = time.perf_counter()
     if tok is not None:
         recs, preflight = length_preflight(recs, tok, args.max_length)
     train, ev = stratified_split(recs, args.eval_fraction, args.split_seed)
@@ -450,12 +646,13 @@ def build_sft(args) -> dict[str, Any]:
     write_jsonl(args.out / "sft_eval.jsonl", ev)
     manifest = _common(args, "sft", t0, refs, pool, report)
     manifest.update(
-        records=_counts(recs), train=_counts(train), eval=_counts(ev), generation=stats,
+        sampling=sampling, records=_counts(recs), train=_counts(train), eval=_counts(ev), generation=stats,
         split={"eval_fraction": args.eval_fraction, "seed": args.split_seed, "strata": "system x kind"},
         files={"sft_train.jsonl": file_sha256(args.out / "sft_train.jsonl"),
                "sft_eval.jsonl": file_sha256(args.out / "sft_eval.jsonl")},
         token_preflight=preflight or "skipped (no --tokenizer); `python -m trainer sft` checks again",
-        wall_time_s={"pool": t_pool, "chats": t_chats, "total": time.perf_counter() - t0},
+        wall_time_s={"pool": t_pool, "chats": t_chats, "preflight_and_write": time.perf_counter() - t2,
+                     "total": time.perf_counter() - t0},
     )
     _write_manifest(args.out / "sft_manifest.json", manifest)
     return manifest

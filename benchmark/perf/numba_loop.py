@@ -116,8 +116,7 @@ def simulate_one(k, tau1, tau2, theta, kp, ki, kd, sim_time, n_samples, setpoint
         u_hist[i] = u
         # S1 sums over sample i.
         abs_e += abs(e)
-        if y > y_max:
-            y_max = y
+        y_max = max(y_max, y)
         if i >= first_tail:
             tail += y
         u_sq += u * u

@@ -107,3 +107,24 @@ def test_torn_last_line_is_dropped_and_the_case_rerun(tmp_path):
     again = _lines(path)
     assert len(again) == 1 and again[0]["success"]
     assert again[0]["session"] != rec["session"]
+
+
+def test_recorded_metrics_match_the_frozen_reference(tmp_path):
+    """Initial and IMC rows of the run equal the published simulator's numbers (S10 data)."""
+    from benchmark import loop
+    from benchmark.agents.imc import IMCAgent
+    from benchmark.cases import load_cases
+    from benchmark.report import read_rounds, summary_rows
+
+    ids = ("first_order_000018", "second_order_000014")
+    cases = [c for c in load_cases("evaluation") if c.case_id in ids]
+    loop.run(cases, IMCAgent(), tmp_path, loop.RunConfig(rounds=1, n_demonstrations=0), progress=False)
+    rows = {r["case_id"]: r for r in summary_rows(read_rounds(tmp_path))}
+    for c in cases:
+        r = rows[c.case_id]
+        assert r["success"] and r["first_success_round"] == 1
+        assert (r["final_kp"], r["final_ki"], r["final_kd"]) == (c.imc_kp, c.imc_ki, c.imc_kd)
+        assert r["init_iae"] == pytest.approx(c.reference["init_iae"], rel=1e-9)
+        assert r["init_overshoot_pct"] == pytest.approx(c.reference["init_overshoot_pct"], rel=1e-9)
+        assert r["final_iae"] == pytest.approx(c.reference["imc_iae"], rel=1e-9)
+        assert r["final_sse_pct"] == pytest.approx(c.reference["imc_sse_pct"], rel=1e-6, abs=1e-12)

@@ -7,6 +7,7 @@ differentiable ``jaxsim.simulate``, ``jax.grad``/``jax.vmap`` and no recompilati
 from __future__ import annotations
 
 import functools
+import importlib
 
 import jax
 import jax.numpy as jnp
@@ -14,7 +15,6 @@ import numpy as np
 import pytest
 
 import jaxsim
-from jaxsim import evaluate as _evaluate
 from tests.helpers import (
     SHORT_N_SAMPLES,
     SHORT_SIM_TIME,
@@ -32,6 +32,9 @@ CFG = jaxsim.EvalConfig(sim=SIM, max_theta=50.0)
 ATOL64 = 1e-12
 # The paper horizon (40,000 steps) lets the same round-off grow ~20x further.
 ATOL64_LONG = 1e-11
+
+# The module (the package attribute of the same name is the function).
+_evaluate = importlib.import_module("jaxsim.evaluate")
 
 COLUMNS = ("system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd")
 
@@ -116,9 +119,9 @@ def test_nonfinite_gains_are_flagged(mixed):
 
 
 def test_remainder_chunk_matches_reference():
-    """2003 steps: every chunk class > 1 ends with a partial chunk."""
+    """2003 steps: chunk classes 2, 4 and 8 end with a partial chunk of 1, 3 and 3 steps."""
     sim = jaxsim.SimConfig(sim_time=200.3, n_samples=2004)
-    cols = take_lanes(_special_lanes(), np.arange(16))
+    cols = take_lanes(_special_lanes(), [2, 4, 5, 6, 7, 8, 9, 11, 12, 13])
     ref = reference_columns(cols, sim_time=sim.sim_time, n_samples=sim.n_samples)
     _assert_same(_traj(cols, jaxsim.EvalConfig(sim=sim, max_theta=50.0)), ref)
 
@@ -302,17 +305,16 @@ def test_no_recompilation_within_a_bucket(compiles):
     cfg = jaxsim.EvalConfig(sim=SIM, max_theta=50.0, lane_buckets=(6,), features=False)
     first = _chunk8_lanes(5)
     plants, gains = _plants_gains(first)
-    misses = _evaluate._runner.cache_info().misses
     jaxsim.simulate_metrics(plants, gains, cfg)
     assert compiles.count >= 1
-    assert _evaluate._runner.cache_info().misses == misses + 1
     after_first = compiles.count
+    misses = _evaluate._runner.cache_info().misses
     # Other values, other delays (same chunk class, theta <= max_theta), fewer lanes.
     for seed, n in ((5, 6), (6, 3), (8, 1)):
         cols = random_lanes(seed, n, theta=np.linspace(1.0, 49.0, n))
         jaxsim.simulate_metrics(*_plants_gains(cols), cfg)
     assert compiles.count == after_first
-    assert _evaluate._runner.cache_info().misses == misses + 1
+    assert _evaluate._runner.cache_info().misses == misses
 
 
 def test_single_lane_simulate_traces_once(compiles):

@@ -19,7 +19,8 @@ def built(tmp_path_factory, request):
     out = tmp_path_factory.mktemp("data")
     tok = request.getfixturevalue("tiny_model_dir")
     common = ["--out", str(out), "--n-demonstrations", "2", *SIM]
-    assert main(["data", "validation", "--fopdt", "10", "--sopdt", "10", *common]) == 0
+    # the generator path of the validation pool is tested with the generator; here the batched sampler
+    assert main(["data", "validation", "--fopdt", "10", "--sopdt", "10", "--sampler", "train", *common]) == 0
     assert main(["data", "sft", "--fopdt", "20", "--sopdt", "20", "--eval-fraction", "0.25", "--tokenizer", tok,
                  "--max-length", "100000", *common]) == 0
     assert main(["data", "grpo", "--fopdt", "10", "--sopdt", "10", "--tokenizer", tok, "--max-prompt-length",
@@ -124,7 +125,7 @@ def test_prompt_pools_carry_process_and_gains(built):
         out = _eval(recs, [[r["kp"], r["ki"], r["kd"]] for r in recs])
         np.testing.assert_allclose(out["iae"], [r["prev_iae"] for r in recs], rtol=1e-12)
     m = json.loads((built / "grpo_manifest.json").read_text())
-    assert m["distinct_processes"] == 20 and m["n_demonstrations"] == 2
+    assert m["distinct_processes"] == 20 and m["n_demonstrations"] == 2 and m["demonstrations_used"] == {"2": 20}
 
 
 def test_long_prompts_drop_whole_demonstrations(built, tiny_model_dir):
@@ -142,5 +143,5 @@ def test_long_prompts_drop_whole_demonstrations(built, tiny_model_dir):
     limit = n_full - 1
     cut, info = prompt_records(cases, cfg, n_demonstrations=3, tokenizer=tok, max_prompt_length=limit)
     assert all(chat_token_length(tok, r["prompt"], add_generation_prompt=True) <= limit for r in cut)
-    assert sum(int(k) * v for k, v in info["n_demonstrations"].items()) < 3 * len(cases)
-    assert "Example 1" in cut[0]["prompt"][1]["content"] or info["n_demonstrations"].get("0")
+    assert sum(int(k) * v for k, v in info["demonstrations_used"].items()) < 3 * len(cases)
+    assert "Example 1" in cut[0]["prompt"][1]["content"] or info["demonstrations_used"].get("0")
