@@ -148,7 +148,7 @@ def _select(args):
         want = set(args.case_id)
         missing = want - {c.case_id for c in cases}
         if missing:
-            raise SystemExit(f"--case-id: unknown case {sorted(missing)[0]!r}")
+            raise SystemExit(f"--case-id: unknown case {min(missing)!r}")
         cases = [c for c in cases if c.case_id in want]
     if args.limit is not None:
         if args.limit < 1:

@@ -44,7 +44,7 @@ def _sim_config(d: Path):
 def _trajectories(cases: Sequence[Case], gains: np.ndarray, sim):
     import jaxsim
 
-    step = max(1, int(round(1.0 / sim.dt)))
+    step = max(1, round(1.0 / sim.dt))
     return jaxsim.simulate_trajectories(
         np.array([c.system for c in cases]), np.array([c.k for c in cases]),
         np.array([c.t for c in cases]), np.array([c.tau1 for c in cases]),
@@ -161,7 +161,7 @@ def loop_response(case: Case, kp: float, ki: float, kd: float, w: np.ndarray):
 def margins(case: Case, kp: float, ki: float, kd: float, n: int = 20000):
     """(phase margin deg, crossover rad/s) at the lowest-margin unity-gain crossover (S20)."""
     w = np.logspace(-5, 5, n) / case.tc
-    mag, ph = loop_response(case, kp, ki, kd, w)
+    mag, _ = loop_response(case, kp, ki, kd, w)
     s = np.sign(mag - 1)
     idx = np.nonzero(s[:-1] * s[1:] < 0)[0]
     best = (np.nan, np.nan)

@@ -478,8 +478,8 @@ def _demonstration_block(system: str, style: str, variant: str, n: int) -> list[
     if not demos:
         return []
     lines = [
-        f"Demonstration cases ({len(demos)} {system.upper()} examples, {style} style): "
-        "each shows an initial response and the recommended gains."
+        (f"Demonstration cases ({len(demos)} {system.upper()} examples, {style} style): "
+         "each shows an initial response and the recommended gains.")
     ]
     for j, d in enumerate(demos, start=1):
         o = d.observation

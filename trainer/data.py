@@ -72,15 +72,27 @@ def _proc_columns(cases) -> dict[str, np.ndarray]:
     return columns(cases, gains="none")
 
 
-def evaluate(proc: dict[str, np.ndarray], idx: np.ndarray, kp, ki, kd, config) -> dict[str, np.ndarray]:
-    """One batched ``jaxsim.evaluate`` over rows ``idx`` of ``proc`` with the given gains."""
+def evaluate(proc: dict[str, np.ndarray], idx: np.ndarray, kp, ki, kd, config, chunk: int = 4096,
+             desc: str = "simulate") -> dict[str, np.ndarray]:
+    """Batched ``jaxsim.evaluate`` over rows ``idx`` of ``proc`` with the given gains.
+
+    Calls of ``chunk`` rows (the largest compiled lane bucket), with a progress bar when
+    there is more than one.
+    """
     import jaxsim
+    from tqdm.auto import tqdm
 
     if len(idx) == 0:
         return {}
+    kp, ki, kd = (np.asarray(g, dtype=np.float64) for g in (kp, ki, kd))
     cols = {k: v[idx] for k, v in proc.items()}
-    return jaxsim.evaluate(cols["system"], cols["k"], cols["t"], cols["tau1"], cols["tau2"], cols["theta"],
-                           np.asarray(kp, float), np.asarray(ki, float), np.asarray(kd, float), config=config)
+    starts = range(0, len(idx), chunk)
+    outs = []
+    for s in tqdm(starts, desc=f"{desc} ({len(idx)} lanes)", disable=len(starts) < 2, leave=False):
+        sl = slice(s, s + chunk)
+        outs.append(jaxsim.evaluate(cols["system"][sl], cols["k"][sl], cols["t"][sl], cols["tau1"][sl],
+                                    cols["tau2"][sl], cols["theta"][sl], kp[sl], ki[sl], kd[sl], config=config))
+    return outs[0] if len(outs) == 1 else {k: np.concatenate([np.asarray(o[k]) for o in outs]) for k in outs[0]}
 
 
 def round6(x) -> np.ndarray:
@@ -225,8 +237,8 @@ def sample_cases(system: str, n: int, seed: int, exclude: list, min_distance: fl
                 init[r, ("kp", "ki", "kd").index(g)] = imc[r, ("kp", "ki", "kd").index(g)] * f
         init = round6(init)
         rows = np.arange(len(idx))
-        o_imc = evaluate(proc, rows, *imc.T, config)
-        o_init = evaluate(proc, rows, *init.T, config)
+        o_imc = evaluate(proc, rows, *imc.T, config, desc=f"{kind} {system} IMC")
+        o_init = evaluate(proc, rows, *init.T, config, desc=f"{kind} {system} initial")
         good = (o_init["finite"].astype(bool) & ~o_init["success"].astype(bool)
                 & (o_init["iae"] >= 1.5 * o_imc["iae"]) & o_imc["finite"].astype(bool))
         for r in np.flatnonzero(good):
@@ -409,7 +421,7 @@ def sft_records(cases: list, config, seed: int, feedback_fraction: float = 0.5, 
         f = rj[pending] / (depth[ri[pending]] + 1.0) + rng.uniform(-jitter_frac, jitter_frac, len(pending))
         f = np.clip(f, 0.05, 0.95)[:, None]
         cand = round6(_interpolate(g0[ri[pending]], gt[ri[pending]], f, rng.normal(0, jitter_log, (len(pending), 3))))
-        out = evaluate(proc, ri[pending], *cand.T, config)
+        out = evaluate(proc, ri[pending], *cand.T, config, desc=f"feedback turns, attempt {attempt + 1}")
         ok = ~out["success"].astype(bool)
         for m, r in enumerate(pending):
             if ok[m]:

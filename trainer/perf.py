@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     for what, n in (("validation", "10"), ("grpo", "10")):
         subprocess.run([sys.executable, "-m", "trainer", "data", what, "--out", str(work / "data"), "--fopdt", n,
-                        "--sopdt", n, *sim], check=True)
+                        "--sopdt", n, "--sampler", "train", *sim], check=True)
     t_data = time.perf_counter() - t0
 
     services = Services()

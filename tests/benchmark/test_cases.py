@@ -61,7 +61,7 @@ def test_write_read_round_trip(tmp_path):
     back = C.read_cases(p)
     assert [c.case_hash for c in back] == [c.case_hash for c in ev]
     assert back[0].reference == ev[0].reference
-    assert open(p).readline().strip().split(",") == list(C.CSV_COLUMNS)
+    assert p.read_text().splitlines()[0].split(",") == list(C.CSV_COLUMNS)
 
 
 def test_bad_input_names_field(tmp_path):
@@ -72,8 +72,7 @@ def test_bad_input_names_field(tmp_path):
     ev = C.load_cases("evaluation")[:1]
     p = tmp_path / "bad.csv"
     C.write_cases(p, ev)
-    text = open(p).read().replace(",109.77,", ",-109.77,")
-    open(p, "w").write(text)
+    p.write_text(p.read_text().replace(",109.77,", ",-109.77,"))
     with pytest.raises(ValueError, match="field t must be positive"):
         C.read_cases(p)
 

@@ -86,7 +86,7 @@ def test_hf_agent_through_the_loop(tiny_model_dir, tmp_path):
     config = loop.RunConfig(rounds=2, n_demonstrations=0, sim_time=400.0, n_samples=4001)
     agent = HFAgent(str(tiny_model_dir), max_new_tokens=8, device="cpu", dtype="float32")
     loop.run(cases, agent, tmp_path, config, progress=False)
-    recs = [json.loads(x) for x in open(tmp_path / "rounds.jsonl")]
+    recs = [json.loads(x) for x in (tmp_path / "rounds.jsonl").read_text().splitlines()]
     assert [r["round"] for r in recs] == [1, 2]
     # a random model's reply is recorded whatever it is; no crash
     assert all(r["verdict"] in ("parse_error", "invalid_sign", "fail", "diverged", "success") for r in recs)

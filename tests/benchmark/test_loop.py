@@ -63,7 +63,7 @@ def test_resume_after_kill_redoes_no_finished_case(tmp_path):
 
     with ScriptedServer(lambda body, n: Action(completion("still no idea"))) as srv2:
         res = subprocess.run(_cmd(srv2.base_url, out), cwd=ROOT, env=env, capture_output=True,
-                             text=True, timeout=300)
+                             text=True, timeout=300, check=False)
         assert res.returncode == 0, res.stderr[-2000:]
         n_requests = len(srv2.requests)
     final = _lines(out / "rounds.jsonl")

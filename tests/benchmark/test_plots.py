@@ -34,7 +34,7 @@ def test_margins_against_python_control():
     c = _case("first_order_000055")
     w = np.logspace(-3, 1, 20000) / c.tc
     mag, ph = plots.loop_response(c, c.imc_kp, c.imc_ki, c.imc_kd, w)
-    gm, pm, sm, wpc, wp, wms = control.stability_margins((mag, ph, w))
+    _, pm, _, _, wp, _ = control.stability_margins((mag, ph, w))
     got_pm, got_wc = plots.margins(c, c.imc_kp, c.imc_ki, c.imc_kd)
     # python-control interpolates on the grid: agreement to the grid's resolution
     assert got_pm == pytest.approx(pm, abs=1e-3)

@@ -209,6 +209,22 @@ def test_demonstration_table_matches_fresh_simulation():
     for a, b in zip(got, packed):
         for k, v in a.items():
             if isinstance(v, float):
-                assert v == pytest.approx(b[k], rel=1e-9, abs=1e-12), k
+                # abs: near-zero errors (sse ~1e-12 %) are Euler round-off and vary with
+                # the device split of the batch
+                assert v == pytest.approx(b[k], rel=1e-9, abs=1e-9), k
             else:
                 assert v == b[k], k
+
+
+def test_rendering_needs_no_jax():
+    # Training-data builders render prompts in processes that must not load JAX.
+    import subprocess
+    import sys
+
+    code = ("import sys; from benchmark import prompts as P; "
+            "o = P.demonstrations('sopdt')[0].observation; "
+            "m = P.initial_messages(o); P.feedback_message(o); "
+            "assert 'jax' not in sys.modules, 'jax imported'; print(len(m))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "2"

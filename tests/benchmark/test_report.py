@@ -88,7 +88,7 @@ def test_summary_csv_columns_and_values(tmp_path):
         if r["success"] == "True":
             assert int(r["first_success_round"]) == int(want["first"])
         assert float(r["final_overshoot_pct"]) == pytest.approx(want["os"], rel=1e-15)
-    lines = [json.loads(x) for x in open(run / "rounds.jsonl")]
+    lines = [json.loads(x) for x in (run / "rounds.jsonl").read_text().splitlines()]
     agent_errors = sum(x["verdict"] == "agent_error" for x in lines)
     assert sum(int(r["n_agent_errors"]) for r in rows) == agent_errors
 
@@ -105,7 +105,7 @@ def test_report_text_holds_ours_and_the_published_numbers(tmp_path):
 
 def test_unfinished_cases_are_not_summarised(tmp_path):
     run = _fake_run(tmp_path, n_cases=4)
-    lines = [json.loads(x) for x in open(run / "rounds.jsonl")]
+    lines = [json.loads(x) for x in (run / "rounds.jsonl").read_text().splitlines()]
     lines = [x for x in lines if not (x["case_id"] == "c000" and x["final"])]
     with open(run / "rounds.jsonl", "w") as f:
         f.writelines(json.dumps(x) + "\n" for x in lines)

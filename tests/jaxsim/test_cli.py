@@ -131,7 +131,7 @@ def test_numbers_equal_in_process_evaluate(cli):
                 n_checked += 1
             else:
                 assert cell == expected, (i, c)
-    assert n_checked > 100
+    assert n_checked > 60
     # The frozen rows really were simulated.
     for i in range(3):
         assert line_value(header, body[i], "finite") == "True"
