@@ -141,9 +141,11 @@ def _serve(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    # Our loggers at the requested level; libraries (JAX is chatty at DEBUG) at INFO.
     logging.basicConfig(
-        level=args.log_level, stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+        level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    logging.getLogger("reward_server").setLevel(args.log_level)
     # Process-level JAX settings, before jaxsim is first imported.
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     import jax
@@ -156,9 +158,13 @@ def _serve(args: argparse.Namespace) -> int:
 
 def _score(args: argparse.Namespace) -> int:
     from reward_server import csvio
-    from reward_server.client import RewardClient
+    from reward_server.client import RewardClient, RewardRpcError, RewardVersionError
 
-    columns = csvio.read_input(args.input)
+    try:
+        raw, columns = csvio.read_input(args.input)
+    except (OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     addresses = [a.strip() for a in args.address.split(",") if a.strip()]
     client = RewardClient(
         addresses if len(addresses) > 1 else addresses[0],
@@ -170,9 +176,12 @@ def _score(args: argparse.Namespace) -> int:
     )
     try:
         out = csvio.score_in_chunks(client, columns, args.chunk)
+    except (RewardRpcError, RewardVersionError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     finally:
         client.close()
-    csvio.write_output(args.output, out)
+    csvio.write_output(args.output, raw, out)
     print(f"scored {len(out['reward'])} rows -> {args.output}", file=sys.stderr)
     return 0
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import time
 from collections import defaultdict
@@ -408,7 +407,3 @@ def run_grpo(cfg: GRPORunConfig, resume_from_checkpoint: str | bool | None = Non
     manifest = _export(trainer, cfg, started, stopped)
     manifest["trainer"] = trainer  # not serialised: for callers that want to inspect the run
     return manifest
-
-
-def finite_or_none(x: float) -> float | None:
-    return x if math.isfinite(x) else None

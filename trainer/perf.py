@@ -27,6 +27,30 @@ from trainer.config import CONFIG_DIR, GRPORunConfig, load_config
 from trainer.launch import Services, wait_for_reward_server
 
 
+def _time_parseable_reward(address: str, work: Path, cfg: GRPORunConfig, repeats: int = 3) -> dict:
+    """One scoring RPC of G x prompts completions that all parse, so every one is simulated."""
+    import csv
+
+    from reward_server.client import RewardClient
+    from trainer.records import PROCESS_COLUMNS, read_jsonl
+
+    n = cfg.prompts_per_rank_per_step * cfg.num_generations
+    pool = read_jsonl(work / "data" / "grpo_prompts.jsonl")
+    with open(work / "data" / "grpo_cases.csv") as fh:
+        imc = {r["case_id"]: r for r in csv.DictReader(fh)}
+    rows = [pool[i % len(pool)] for i in range(n)]
+    cols = {c: [r[c] for r in rows] for c in PROCESS_COLUMNS}
+    completion = [f"P:{float(imc[r['id']]['imc_kp']):.6g}; I:{float(imc[r['id']]['imc_ki']):.6g}; "
+                  f"D:{float(imc[r['id']]['imc_kd']):.6g}" for r in rows]
+    client = RewardClient(address, timeout=120.0)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        client.score(**cols, completion=completion, truncated=[False] * n)
+        times.append(time.perf_counter() - t0)
+    return {"n": n, "min_s": min(times), "repeats": repeats}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m trainer.perf", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -67,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
             "validation_file": str(work / "data" / "validation.jsonl"), "output_dir": str(work / "grpo"),
             "reward_server": [address], "max_steps": args.steps, "save_steps": 10_000, "validation_max_cases": 4})
         manifest = run_grpo(cfg)
+        parseable = _time_parseable_reward(address, work, cfg)
     finally:
         services.stop_all()
     trainer = manifest.pop("trainer")
@@ -89,6 +114,10 @@ def main(argv: list[str] | None = None) -> int:
         mean = [statistics.fmean(r[i] for r in rows[1:]) for i in range(1, 5)]
         print(f"mean of steps 2..{rows[-1][0]}: total {mean[0]:.3f} s = generation {mean[1]:.3f} + "
               f"reward {mean[2]:.3f} + update {mean[3]:.3f}")
+    print(f"reward call with {parseable['n']} parseable completions (the pool's balanced IMC gains as canonical "
+          f"replies, i.e. every one simulated): min {parseable['min_s']:.3f} s over {parseable['repeats']} calls")
+    parsed = [h.get("pid_reward/safe") for h in trainer.state.log_history if "pid_reward/safe" in h]
+    print(f"share of safe (parsed and stable) completions per step: {parsed}")
     prompt_tokens = [len(trainer.processing_class.apply_chat_template(r["prompt"], tokenize=True,
                                                                        add_generation_prompt=True)["input_ids"])
                      for r in trainer.train_dataset.select(range(4))]

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -113,7 +112,3 @@ def preflight_lengths(tokenizer, chats: Sequence[Sequence[dict]], limit: int, *,
         raise ValueError(f"{len(over)} {what}(s) exceed the {limit}-token limit (rejected, never truncated); "
                          f"first: {over[:5]}")
     return lengths
-
-
-def nan_to_none(x: float) -> float | None:
-    return None if isinstance(x, float) and math.isnan(x) else x

@@ -61,7 +61,7 @@ QUICK_LANES = (1, 16, 256, 4096)
 BIG = 65536
 SYSTEMS = ("fopdt", "sopdt")
 MAX_THETA = 200.0  # paper range; fixes the delay buffer, so one kernel per bucket
-DEFAULT_BIG = "score:float64:fopdt,score:float64:sopdt,score:float32:fopdt,score:float32:sopdt,reward:float64:fopdt"
+DEFAULT_BIG = "score:float64:fopdt,score:float64:sopdt,score:float32:fopdt,reward:float64:fopdt"
 
 
 def _args(argv=None) -> argparse.Namespace:

@@ -341,7 +341,7 @@ def test_shutdown_drains_an_in_flight_call(short_cfg, eval_config):
     t = threading.Thread(target=call)
     t.start()
     deadline = time.monotonic() + 10
-    while srv.servicer.stats.calls == 0 and len(srv.batcher._pending) == 0:
+    while not any(job.fn is None for job in list(srv.batcher._pending)):  # Score is queued
         assert time.monotonic() < deadline
         time.sleep(0.01)
     stopped = srv.stop(grace=20)
@@ -387,16 +387,19 @@ def test_help_explains_every_flag():
     assert "127.0.0.1:50051" in out
 
 
+@pytest.mark.timeout(300)
 def test_cli_serve_subprocess_scores_and_exits_0_on_sigterm(tmp_path, eval_config):
+    log_path = tmp_path / "server.log"
+    log = open(log_path, "w")
     proc = subprocess.Popen(
         [sys.executable, "-m", "reward_server", "serve", "--address", "127.0.0.1:0",
          "--sim-time", "40", "--n-samples", "401", "--lane-buckets", "16", "--max-theta", "20",
          "--log-level", "DEBUG"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=tmp_path,
+        stdout=subprocess.PIPE, stderr=log, text=True, env=_env(), cwd=tmp_path,
     )
     try:
         line = proc.stdout.readline()
-        assert line.startswith("listening on 127.0.0.1:"), (line, proc.stderr.read() if proc.poll() is not None else "")
+        assert line.startswith("listening on 127.0.0.1:"), (line, log_path.read_text()[-3000:])
         address = line.split()[-1]
         rows = take(grid(), [0, 1, 2, 3])
         with RewardClient(address, timeout=60) as c:
@@ -408,35 +411,70 @@ def test_cli_serve_subprocess_scores_and_exits_0_on_sigterm(tmp_path, eval_confi
         assert_same_output(out, local_evaluate(rows, cfg), "cli server")
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(60) == 0
-        err = proc.stderr.read()
+        err = log_path.read_text()
         assert "Score items=4" in err and "summary:" in err
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+        log.close()
 
 
-def test_cli_score_writes_the_columns_of_jaxsim_evaluate(server, eval_config, tmp_path):
-    cols = take(grid(), list(range(0, 52, 3)))
+def _write_csv(path, cols, names):
     import csv
 
-    path_in, path_out = tmp_path / "in.csv", tmp_path / "out.csv"
-    names = ["system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd", "prev_iae", "completion", "truncated"]
-    with open(path_in, "w", newline="") as f:
+    with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(names)
         for i in range(len(cols["k"])):
             row = [cols[n][i] for n in names]
             w.writerow(["" if (v is None or (isinstance(v, float) and math.isnan(v))) else v for v in row])
+
+
+def _read_csv(path):
+    import csv
+
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.timeout(300)
+def test_cli_score_writes_what_jaxsim_evaluate_writes(server, tmp_path):
+    cols = take(grid(), [i for i in range(0, 54, 3) if grid()["completion"][i] != ""])
+    names = ["system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd", "prev_iae", "completion", "truncated"]
+    path_in = tmp_path / "in.csv"
+    _write_csv(path_in, cols, names)
     subprocess.run(
-        [sys.executable, "-m", "reward_server", "score", str(path_in), "-o", str(path_out),
+        [sys.executable, "-m", "reward_server", "score", str(path_in), "-o", str(tmp_path / "wire.csv"),
          "--address", server.address],
         check=True, capture_output=True, text=True, env=_env(),
     )
-    with open(path_out, newline="") as f:
-        rows = list(csv.DictReader(f))
-    local = local_evaluate(cols, eval_config)
-    assert list(rows[0]) == list(local)
-    got_reward = np.array([float(r["reward"]) for r in rows])
-    np.testing.assert_allclose(got_reward, local["reward"], rtol=1e-12, atol=1e-12)
-    assert [r["failure_reason"] for r in rows] == local["failure_reason"].tolist()
+    subprocess.run(
+        [sys.executable, "-m", "jaxsim", "evaluate", str(path_in), "-o", str(tmp_path / "local.csv"),
+         "--sim-time", "400", "--n-samples", "4001", "-q"],
+        check=True, capture_output=True, text=True, env=_env(),
+    )
+    wire, local = _read_csv(tmp_path / "wire.csv"), _read_csv(tmp_path / "local.csv")
+    assert list(wire[0]) == list(local[0])
+    assert len(wire) == len(local) == len(cols["k"])
+    for i, (a, b) in enumerate(zip(wire, local)):
+        for key in b:
+            if a[key] == b[key]:
+                continue
+            # Numbers may differ in the last bits between two processes' compilations.
+            np.testing.assert_allclose(float(a[key]), float(b[key]), rtol=1e-12, atol=1e-12,
+                                       err_msg=f"row {i} column {key}")
+
+
+def test_cli_score_reports_a_refused_row(server, tmp_path):
+    cols = take(grid(), [0, 1])
+    cols["theta"] = np.array([1.0, 500.0])
+    path_in = tmp_path / "in.csv"
+    _write_csv(path_in, cols, ["system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd"])
+    proc = subprocess.run(
+        [sys.executable, "-m", "reward_server", "score", str(path_in), "-o", str(tmp_path / "out.csv"),
+         "--address", server.address],
+        capture_output=True, text=True, env=_env(),
+    )
+    assert proc.returncode == 1
+    assert "INVALID_ARGUMENT: items[1].process.theta: 500.0 s is beyond" in proc.stderr

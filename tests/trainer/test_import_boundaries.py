@@ -8,6 +8,7 @@ import pytest
 TRAINING_MODULES = [
     "trainer", "trainer.config", "trainer.records", "trainer.kl_control", "trainer.selection",
     "trainer.validation", "trainer.sft", "trainer.grpo", "trainer.launch", "trainer.__main__",
+    "trainer.tiny_model", "trainer.perf",
     "reward_server.trl_reward", "reward_server.client",
 ]
 

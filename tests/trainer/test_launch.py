@@ -57,7 +57,6 @@ def test_services_wait_for_health_and_tear_down(tmp_path):
 
     pytest.importorskip("jaxsim")
     from reward_server.client import RewardClient
-
     from trainer.launch import Services, wait_for_reward_server
 
     services = Services()
