@@ -40,7 +40,7 @@ class JobDropped(Exception):
 
 
 class _Job:
-    __slots__ = ("columns", "n", "future", "deadline", "enqueued", "cancelled", "fn")
+    __slots__ = ("cancelled", "columns", "deadline", "enqueued", "fn", "future", "n")
 
     def __init__(self, columns: Columns | None, n: int, deadline: float | None, fn=None):
         self.columns = columns

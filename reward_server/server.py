@@ -136,7 +136,6 @@ class RewardServer:
 
     def _warmup(self) -> None:
         import jaxsim
-
         from reward_server import service
 
         t0 = time.perf_counter()

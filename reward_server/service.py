@@ -15,10 +15,10 @@ import time
 from typing import Any
 
 import grpc
-import jaxsim
 import numpy as np
-from jaxsim.config import Criteria, SimConfig
 
+import jaxsim
+from jaxsim.config import Criteria, SimConfig
 from reward_server import convert
 from reward_server.batching import JobDropped, MicroBatcher
 from reward_server.config import ServerConfig

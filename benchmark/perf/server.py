@@ -184,14 +184,16 @@ def main(argv=None) -> int:
     def inproc(cols):
         return jaxsim.evaluate(**cols, config=config)
 
+    grpo_label = f"GRPO {args.clients}x{args.candidates}"
+    sweep_label = f"sweep {args.sweep_items}"
     rows = []
-    rows.append(("GRPO 5x16", "in-process, 16 per call (5 threads)",
+    rows.append((grpo_label, "in-process, 16 per call (5 threads)",
                  _grpo(inproc, grpo_cols, args.clients, args.candidates, args.steps)))
 
     def inproc_step(cols):  # one 80-candidate call per step, the in-process best case
         return jaxsim.evaluate(**cols, config=config)
 
-    rows.append(("GRPO 5x16", "in-process, whole step in one call",
+    rows.append((grpo_label, "in-process, whole step in one call",
                  _grpo(inproc_step, grpo_cols, 1, args.clients * args.candidates, args.steps)))
 
     sweep_inproc = _sweep(inproc, sweep_cols, args.sweep_calls)
@@ -211,11 +213,12 @@ def main(argv=None) -> int:
                     _local.c = next(_pool)
             return _local.c.score(**cols)
 
-        rows.append(("GRPO 5x16", label, _grpo(wire, grpo_cols, args.clients, args.candidates, args.steps)))
+        rows.append((grpo_label, label, _grpo(wire, grpo_cols, args.clients, args.candidates, args.steps)))
         if cfg.batching:
-            rows.append(("sweep 4096", "in-process", sweep_inproc))
+            rows.append((sweep_label, "in-process", sweep_inproc))
             sweep_client = RewardClient(srv.address, timeout=3600)
-            rows.append(("sweep 4096", label, _sweep(lambda c: sweep_client.score(**c), sweep_cols, args.sweep_calls)))
+            sweep_call = lambda c, _c=sweep_client: _c.score(**c)  # noqa: E731
+            rows.append((sweep_label, label, _sweep(sweep_call, sweep_cols, args.sweep_calls)))
             sweep_client.close()
         for c in clients:
             c.close()
@@ -228,13 +231,13 @@ def main(argv=None) -> int:
         step = f"{r['step_p99']:.0f}" if "step_p99" in r else "-"
         print(f"| {load} | {path} | {r['cand_per_s']:.0f} | {r['p50']:.0f} | {r['p99']:.0f} | {step} |")
     by = {(load, path): r for load, path, r in rows}
-    on = by[("GRPO 5x16", "server, batching on")]
-    off = by[("GRPO 5x16", "server, batching off")]
-    wire_sweep = by[("sweep 4096", "server, batching on")]
+    on = by[(grpo_label, "server, batching on")]
+    off = by[(grpo_label, "server, batching off")]
+    wire_sweep = by[(sweep_label, "server, batching on")]
     overhead = wire_sweep["min_s"] / sweep_inproc["min_s"] - 1.0
     print()
     print(f"micro-batching speed-up (GRPO-shaped, on / off): {on['cand_per_s'] / off['cand_per_s']:.2f}x  (target >= 4x)")
-    print(f"wire overhead, 4096-item calls (best of {args.sweep_calls}): {100 * overhead:.1f} %  (target <= 20 %)")
+    print(f"wire overhead, {args.sweep_items}-item calls (best of {args.sweep_calls}): {100 * overhead:.1f} %  (target <= 20 %)")
     print(f"p99 of one {args.clients * args.candidates}-candidate training step (batching on): "
           f"{on['step_p99']:.0f} ms  (target < 250 ms)")
     return 0

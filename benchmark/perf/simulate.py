@@ -26,7 +26,7 @@ Every timed call ends in NumPy arrays (so the device work is complete). For each
 row the first call is timed apart (it compiles when it is the first call of a lane
 bucket); "steady" is the min over the following repeats, "mean" their mean (first
 excluded), and compile = first - steady min. 65,536-lane rows run in a fresh
-subprocess each, which reports its peak RSS (``ru_maxrss``). Speed is printed,
+subprocess each, which reports its peak RSS (VmHWM; ``ru_maxrss`` off Linux). Speed is printed,
 never asserted.
 """
 
@@ -394,6 +394,22 @@ def bucket_of(lanes: int, n_dev: int) -> str:
     return f"{size}" if blocks == 1 else f"{blocks}x{size}"
 
 
+def peak_rss_mb() -> float:
+    """This process's resident-set high-water mark in MB.
+
+    Linux's VmHWM belongs to the address space, so it starts afresh at exec;
+    ``ru_maxrss`` does not (it keeps the forking parent's peak), hence the fallback only.
+    """
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
 def child_main(spec: dict) -> None:
     """65,536-lane row in a fresh process: compile on 4096 lanes, time, report peak RSS."""
     import jax
@@ -405,7 +421,7 @@ def child_main(spec: dict) -> None:
     t0 = time.perf_counter()
     warm()
     warm_s = time.perf_counter() - t0
-    rss_warm = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    rss_warm = peak_rss_mb()
     fn = workload_fn(spec["workload"], cases, args, spec["dtype"])
     times = []
     for _ in range(spec["repeats"]):
@@ -413,7 +429,7 @@ def child_main(spec: dict) -> None:
         fn()
         times.append(time.perf_counter() - t0)
     print(json.dumps({"warm_s": warm_s, "times": times, "rss_after_warm_mb": rss_warm,
-                      "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}))
+                      "peak_rss_mb": peak_rss_mb()}))
 
 
 def run_child(workload: str, dtype: str, system: str, lanes: int, args) -> dict:
@@ -523,7 +539,7 @@ def render(env: dict, args, rows: list[Row], numba_rows: dict, numba_info: dict,
     if big:
         out.append(f"## Peak memory, {BIG} lanes (fresh subprocess per row)")
         out.append("")
-        out.append("| workload | system | dtype | compiling 4096-lane call s | RSS after it MB | peak RSS MB |")
+        out.append("| workload | system | dtype | compiling 4096-lane call s | peak RSS after it MB | peak RSS MB |")
         out.append("|---|---|---|---:|---:|---:|")
         for r in big:
             out.append(f"| {r.workload} | {r.system} | {r.dtype} | {_fmt(r.warm_s)} | "

@@ -9,7 +9,8 @@ import numpy as np
 SHORT = dict(
     sim_time=400.0,
     n_samples=4001,
-    lane_buckets=(16, 64, 256),
+    lane_buckets=(16, 64),
+    max_batch_lanes=64,
     max_items=512,
     max_theta=200.0,
     max_wait_ms=2.0,

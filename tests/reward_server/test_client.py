@@ -9,12 +9,17 @@ import threading
 from concurrent import futures
 
 import grpc
-import jaxsim
 import numpy as np
 import pytest
 
+import jaxsim
 from reward_server import client as client_mod, convert
-from reward_server.client import AsyncRewardClient, RewardClient, RewardRpcError, RewardVersionError
+from reward_server.client import (
+    AsyncRewardClient,
+    RewardClient,
+    RewardRpcError,
+    RewardVersionError,
+)
 from reward_server.proto import reward_pb2 as pb, reward_pb2_grpc as pb_grpc
 from reward_server.trl_reward import (
     AsyncPIDRewardFunction,
@@ -24,7 +29,6 @@ from reward_server.trl_reward import (
 )
 
 from ._cases import assert_same_output, grid, take
-
 
 # ------------------------------------------------------------------ a scripted server
 

@@ -6,7 +6,7 @@ import pytest
 
 pytest.importorskip("grpc_tools")
 
-from reward_server import codegen  # noqa: E402
+from reward_server import codegen
 
 
 def test_stubs_match_a_fresh_generation(tmp_path: pathlib.Path):

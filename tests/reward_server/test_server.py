@@ -15,13 +15,13 @@ import threading
 import time
 
 import grpc
-import jaxsim
 import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+import jaxsim
 from reward_server import convert, service
-from reward_server.client import RewardClient, RewardRpcError
+from reward_server.client import RewardClient
 from reward_server.config import ServerConfig
 from reward_server.proto import reward_pb2 as pb
 from reward_server.server import create_server

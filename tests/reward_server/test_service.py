@@ -6,10 +6,10 @@ import threading
 
 import grpc
 import grpc_testing
-import jaxsim
 import numpy as np
 import pytest
 
+import jaxsim
 from reward_server import convert, service
 from reward_server.batching import MicroBatcher
 from reward_server.proto import reward_pb2 as pb

@@ -155,3 +155,19 @@ def test_outage_stops_with_checkpoint_and_resume_continues(sft_tiny_model_dir, p
     assert trainer.lr_scheduler.last_epoch == 3
     # the sampler continued where it stopped: steps 2 and 3 drew the prompts of an uninterrupted run
     assert [c["ids"] for c in trainer.reward_funcs[0].calls] == reference_ids[1:]
+
+
+def test_validate_command_scores_a_model_through_the_server(sft_tiny_model_dir, pools, reward_server, received,
+                                                             capsys):
+    import json
+
+    from trainer.__main__ import main
+
+    assert main(["validate", "--model", sft_tiny_model_dir, "--validation-file", str(pools / "val.jsonl"),
+                 "--reward-server", reward_server, "--max-new-tokens", "24"]) == 0
+    out = capsys.readouterr().out
+    summary = json.loads(out[out.index("{"):])
+    assert summary["n_cases"] == 3 and summary["step"] == 0
+    assert len(received) == 1 and len(received[0]["completion"]) == 3  # one batched scoring call
+    rewards = received[0]["reward"]
+    assert summary["mean_reward"] == pytest.approx(sum(rewards) / 3)
