@@ -29,9 +29,13 @@ def _buckets(text: str) -> tuple[int, ...]:
     try:
         values = tuple(int(v) for v in text.split(",") if v.strip())
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--lane-buckets must be comma-separated integers, got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"--lane-buckets must be comma-separated integers, got {text!r}"
+        )
     if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"--lane-buckets must be positive integers, got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"--lane-buckets must be positive integers, got {text!r}"
+        )
     return values
 
 
@@ -47,30 +51,91 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--address", default="127.0.0.1:50051", help="HOST:PORT to listen on; port 0 picks a free port")
-    p.add_argument("--max-batch-lanes", type=int, default=_DEFAULTS.max_batch_lanes, help=_HELP["max_batch_lanes"])
-    p.add_argument("--max-wait-ms", type=float, default=_DEFAULTS.max_wait_ms, help=_HELP["max_wait_ms"])
-    p.add_argument("--no-batching", action="store_true", help="disable micro-batching: one simulator call per request (for comparisons)")
-    p.add_argument("--max-items", type=int, default=_DEFAULTS.max_items, help=_HELP["max_items"])
-    p.add_argument("--max-message-mb", type=float, default=_DEFAULTS.max_message_bytes / MiB, help="largest request or response message, MiB")
-    p.add_argument("--dtype", choices=("float32", "float64"), default=_DEFAULTS.dtype, help=_HELP["dtype"])
-    p.add_argument("--workers", type=int, default=_DEFAULTS.workers, help=_HELP["workers"])
-    p.add_argument("--max-concurrent-rpcs", type=int, default=None, help=_HELP["max_concurrent_rpcs"])
+    p.add_argument(
+        "--address",
+        default="127.0.0.1:50051",
+        help="HOST:PORT to listen on; port 0 picks a free port",
+    )
+    p.add_argument(
+        "--max-batch-lanes",
+        type=int,
+        default=_DEFAULTS.max_batch_lanes,
+        help=_HELP["max_batch_lanes"],
+    )
+    p.add_argument(
+        "--max-wait-ms",
+        type=float,
+        default=_DEFAULTS.max_wait_ms,
+        help=_HELP["max_wait_ms"],
+    )
+    p.add_argument(
+        "--no-batching",
+        action="store_true",
+        help="disable micro-batching: one simulator call per request (for comparisons)",
+    )
+    p.add_argument(
+        "--max-items", type=int, default=_DEFAULTS.max_items, help=_HELP["max_items"]
+    )
+    p.add_argument(
+        "--max-message-mb",
+        type=float,
+        default=_DEFAULTS.max_message_bytes / MiB,
+        help="largest request or response message, MiB",
+    )
+    p.add_argument(
+        "--dtype",
+        choices=("float32", "float64"),
+        default=_DEFAULTS.dtype,
+        help=_HELP["dtype"],
+    )
+    p.add_argument(
+        "--workers", type=int, default=_DEFAULTS.workers, help=_HELP["workers"]
+    )
+    p.add_argument(
+        "--max-concurrent-rpcs",
+        type=int,
+        default=None,
+        help=_HELP["max_concurrent_rpcs"],
+    )
     p.add_argument("--tls-cert", default=None, help=_HELP["tls_cert"])
     p.add_argument("--tls-key", default=None, help=_HELP["tls_key"])
     p.add_argument(
         "--token-file",
         default=None,
-        help=_HELP["token"] + "; the token is read from this file, or from the environment "
+        help=_HELP["token"]
+        + "; the token is read from this file, or from the environment "
         "variable PID_REWARD_TOKEN (kept off the command line, where ps shows it)",
     )
-    p.add_argument("--sim-time", type=float, default=_DEFAULTS.sim_time, help=_HELP["sim_time"])
-    p.add_argument("--n-samples", type=int, default=_DEFAULTS.n_samples, help=_HELP["n_samples"])
-    p.add_argument("--max-theta", type=float, default=_DEFAULTS.max_theta, help=_HELP["max_theta"])
-    p.add_argument("--lane-buckets", type=_buckets, default=",".join(map(str, _DEFAULTS.lane_buckets)), help=_HELP["lane_buckets"] + "; comma-separated")
-    p.add_argument("--grace", type=float, default=_DEFAULTS.grace_s, help=_HELP["grace_s"])
-    p.add_argument("--summary-interval", type=float, default=_DEFAULTS.summary_interval_s, help=_HELP["summary_interval_s"])
-    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="DEBUG logs one line per call")
+    p.add_argument(
+        "--sim-time", type=float, default=_DEFAULTS.sim_time, help=_HELP["sim_time"]
+    )
+    p.add_argument(
+        "--n-samples", type=int, default=_DEFAULTS.n_samples, help=_HELP["n_samples"]
+    )
+    p.add_argument(
+        "--max-theta", type=float, default=_DEFAULTS.max_theta, help=_HELP["max_theta"]
+    )
+    p.add_argument(
+        "--lane-buckets",
+        type=_buckets,
+        default=",".join(map(str, _DEFAULTS.lane_buckets)),
+        help=_HELP["lane_buckets"] + "; comma-separated",
+    )
+    p.add_argument(
+        "--grace", type=float, default=_DEFAULTS.grace_s, help=_HELP["grace_s"]
+    )
+    p.add_argument(
+        "--summary-interval",
+        type=float,
+        default=_DEFAULTS.summary_interval_s,
+        help=_HELP["summary_interval_s"],
+    )
+    p.add_argument(
+        "--log-level",
+        default="INFO",
+        choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+        help="DEBUG logs one line per call",
+    )
 
 
 def _add_score(sub: argparse._SubParsersAction) -> None:
@@ -86,14 +151,43 @@ def _add_score(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("input", metavar="IN.csv", help="input CSV")
-    p.add_argument("-o", "--output", metavar="OUT.csv", required=True, help="output CSV")
-    p.add_argument("--address", default="127.0.0.1:50051", help="HOST:PORT of the server; comma-separate several for round-robin")
-    p.add_argument("--timeout", type=float, default=600.0, help="deadline per request, s")
-    p.add_argument("--chunk", type=int, default=4096, help="rows per request (at most the server's --max-items)")
-    p.add_argument("--token-file", default=None, help="file holding the shared token (or set PID_REWARD_TOKEN)")
-    p.add_argument("--tls-ca", default=None, help="PEM root certificate(s) to verify a TLS server with")
-    p.add_argument("--tls-server-name", default=None, help="host name the TLS certificate is checked against")
-    p.add_argument("--expected-reward-version", default=None, help="refuse a server whose reward version differs")
+    p.add_argument(
+        "-o", "--output", metavar="OUT.csv", required=True, help="output CSV"
+    )
+    p.add_argument(
+        "--address",
+        default="127.0.0.1:50051",
+        help="HOST:PORT of the server; comma-separate several for round-robin",
+    )
+    p.add_argument(
+        "--timeout", type=float, default=600.0, help="deadline per request, s"
+    )
+    p.add_argument(
+        "--chunk",
+        type=int,
+        default=4096,
+        help="rows per request (at most the server's --max-items)",
+    )
+    p.add_argument(
+        "--token-file",
+        default=None,
+        help="file holding the shared token (or set PID_REWARD_TOKEN)",
+    )
+    p.add_argument(
+        "--tls-ca",
+        default=None,
+        help="PEM root certificate(s) to verify a TLS server with",
+    )
+    p.add_argument(
+        "--tls-server-name",
+        default=None,
+        help="host name the TLS certificate is checked against",
+    )
+    p.add_argument(
+        "--expected-reward-version",
+        default=None,
+        help="refuse a server whose reward version differs",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -134,7 +228,9 @@ def _serve(args: argparse.Namespace) -> int:
             sim_time=args.sim_time,
             n_samples=args.n_samples,
             max_theta=args.max_theta,
-            lane_buckets=args.lane_buckets if isinstance(args.lane_buckets, tuple) else _buckets(args.lane_buckets),
+            lane_buckets=args.lane_buckets
+            if isinstance(args.lane_buckets, tuple)
+            else _buckets(args.lane_buckets),
             grace_s=args.grace,
             summary_interval_s=args.summary_interval,
         )
@@ -143,7 +239,9 @@ def _serve(args: argparse.Namespace) -> int:
         return 2
     # Our loggers at the requested level; libraries (JAX is chatty at DEBUG) at INFO.
     logging.basicConfig(
-        level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+        level=logging.INFO,
+        stream=sys.stderr,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
     logging.getLogger("reward_server").setLevel(args.log_level)
     # Process-level JAX settings, before jaxsim is first imported.

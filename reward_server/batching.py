@@ -42,7 +42,9 @@ class JobDropped(Exception):
 class _Job:
     __slots__ = ("cancelled", "columns", "deadline", "enqueued", "fn", "future", "n")
 
-    def __init__(self, columns: Columns | None, n: int, deadline: float | None, fn=None):
+    def __init__(
+        self, columns: Columns | None, n: int, deadline: float | None, fn=None
+    ):
         self.columns = columns
         self.n = n
         self.future: Future = Future()
@@ -104,7 +106,9 @@ def padded_size(n: int, buckets: Sequence[int]) -> int:
 
 def concat_columns(jobs: Sequence[_Job]) -> dict[str, np.ndarray]:
     keys = jobs[0].columns.keys()
-    return {key: np.concatenate([np.asarray(j.columns[key]) for j in jobs]) for key in keys}
+    return {
+        key: np.concatenate([np.asarray(j.columns[key]) for j in jobs]) for key in keys
+    }
 
 
 def split_output(out: Mapping[str, Any], sizes: Sequence[int]) -> list[dict[str, Any]]:
@@ -155,15 +159,21 @@ class MicroBatcher:
         self._stopping = False
         self._stats = BatchStats()
         self._stats_lock = threading.Lock()
-        self._thread = threading.Thread(target=self._run, name="reward-batcher", daemon=True)
+        self._thread = threading.Thread(
+            target=self._run, name="reward-batcher", daemon=True
+        )
         self._thread.start()
 
     # ------------------------------------------------------------------ public
-    def submit(self, columns: Columns, n: int, deadline: float | None = None) -> JobHandle:
+    def submit(
+        self, columns: Columns, n: int, deadline: float | None = None
+    ) -> JobHandle:
         """Queue ``n`` rows; ``deadline`` is a ``time.monotonic()`` value or None."""
         return self._put(_Job(columns, int(n), deadline))
 
-    def submit_call(self, fn: Callable[[], Any], deadline: float | None = None) -> JobHandle:
+    def submit_call(
+        self, fn: Callable[[], Any], deadline: float | None = None
+    ) -> JobHandle:
         """Queue a call that runs alone on the worker thread (e.g. trajectories)."""
         return self._put(_Job(None, 0, deadline, fn=fn))
 
@@ -265,7 +275,11 @@ class MicroBatcher:
         except Exception as exc:
             if len(jobs) > 1:
                 # Isolate the job that failed: the others must not share its error.
-                log.warning("coalesced call of %d jobs failed (%s); retrying one by one", len(jobs), exc)
+                log.warning(
+                    "coalesced call of %d jobs failed (%s); retrying one by one",
+                    len(jobs),
+                    exc,
+                )
                 for job in jobs:
                     self._run_batch([job])
                 return
@@ -283,7 +297,9 @@ class MicroBatcher:
             s.padded_rows += padded_size(sum(sizes), self.lane_buckets)
             s.jobs += len(jobs)
             s.busy_s += busy
-        log.debug("evaluate: %d jobs, %d rows, %.1f ms", len(jobs), sum(sizes), busy * 1e3)
+        log.debug(
+            "evaluate: %d jobs, %d rows, %.1f ms", len(jobs), sum(sizes), busy * 1e3
+        )
 
     def _succeed(self, job: _Job, result: Any) -> None:
         if not job.future.done():

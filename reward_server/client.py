@@ -88,17 +88,30 @@ def channel_target(addresses: str | Sequence[str]) -> tuple[str, str | None]:
     for addr in addresses:
         host, port = _split_host_port(addr)
         first_host = first_host or host
-        ips = [host] if _is_ip(host) else sorted(
-            {info[4][0] for info in socket.getaddrinfo(host, int(port), type=socket.SOCK_STREAM)}
+        ips = (
+            [host]
+            if _is_ip(host)
+            else sorted(
+                {
+                    info[4][0]
+                    for info in socket.getaddrinfo(
+                        host, int(port), type=socket.SOCK_STREAM
+                    )
+                }
+            )
         )
         for ip in ips:
-            (v6 if ":" in ip else v4).append(f"[{ip}]:{port}" if ":" in ip else f"{ip}:{port}")
+            (v6 if ":" in ip else v4).append(
+                f"[{ip}]:{port}" if ":" in ip else f"{ip}:{port}"
+            )
     if v4:
         return "ipv4:" + ",".join(v4), None if _is_ip(first_host) else first_host
     return "ipv6:" + ",".join(v6), None if _is_ip(first_host) else first_host
 
 
-def service_config(max_attempts: int, initial_backoff_s: float, max_backoff_s: float) -> str:
+def service_config(
+    max_attempts: int, initial_backoff_s: float, max_backoff_s: float
+) -> str:
     """round_robin plus a retry policy for UNAVAILABLE / RESOURCE_EXHAUSTED only."""
     method: dict[str, Any] = {"name": [{"service": SERVICE_NAME}]}
     if max_attempts > 1:  # gRPC refuses a retry policy with fewer than 2 attempts
@@ -109,7 +122,9 @@ def service_config(max_attempts: int, initial_backoff_s: float, max_backoff_s: f
             "backoffMultiplier": 2.0,
             "retryableStatusCodes": list(RETRYABLE_CODES),
         }
-    return json.dumps({"loadBalancingConfig": [{"round_robin": {}}], "methodConfig": [method]})
+    return json.dumps(
+        {"loadBalancingConfig": [{"round_robin": {}}], "methodConfig": [method]}
+    )
 
 
 class _ClientBase:
@@ -134,7 +149,9 @@ class _ClientBase:
         if not timeout or timeout <= 0:
             raise ValueError(f"timeout must be > 0 seconds, got {timeout!r}")
         if not 1 <= max_attempts <= 5:
-            raise ValueError(f"max_attempts must be in 1..5 (gRPC's cap), got {max_attempts!r}")
+            raise ValueError(
+                f"max_attempts must be in 1..5 (gRPC's cap), got {max_attempts!r}"
+            )
         self.address = address if isinstance(address, str) else list(address)
         self.timeout = float(timeout)
         self.token = token
@@ -169,11 +186,18 @@ class _ClientBase:
     def _address_text(self) -> str:
         return self.address if isinstance(self.address, str) else ",".join(self.address)
 
-    def _channel_args(self) -> tuple[str, list[tuple[str, Any]], grpc.ChannelCredentials | None]:
+    def _channel_args(
+        self,
+    ) -> tuple[str, list[tuple[str, Any]], grpc.ChannelCredentials | None]:
         target, host = channel_target(self.address)
         n = self.max_message_bytes
         options = [
-            ("grpc.service_config", service_config(self.max_attempts, self.initial_backoff_s, self.max_backoff_s)),
+            (
+                "grpc.service_config",
+                service_config(
+                    self.max_attempts, self.initial_backoff_s, self.max_backoff_s
+                ),
+            ),
             ("grpc.enable_retries", 1),
             ("grpc.max_receive_message_length", n),
             ("grpc.max_send_message_length", n),
@@ -196,7 +220,10 @@ class _ClientBase:
 
     def _check(self, response: Any) -> None:
         version = response.reward_version
-        if self.expected_reward_version is not None and version != self.expected_reward_version:
+        if (
+            self.expected_reward_version is not None
+            and version != self.expected_reward_version
+        ):
             raise RewardVersionError(
                 f"reward server {self._address_text} computes reward {version!r}, but this "
                 f"client expects {self.expected_reward_version!r}; refusing its rewards"
@@ -205,27 +232,38 @@ class _ClientBase:
         self.server_settings = convert.settings_dict(response.sim, response.criteria)
 
     @staticmethod
-    def _score_output(response: pb.ScoreResponse, inputs: dict[str, Any]) -> dict[str, np.ndarray]:
+    def _score_output(
+        response: pb.ScoreResponse, inputs: dict[str, Any]
+    ) -> dict[str, np.ndarray]:
         results = convert.result_columns(response.results)
         return {**inputs, **results}
 
     @staticmethod
-    def _simulate_request(system, k, t, tau1, tau2, theta, kp, ki, kd, trajectories, decimate):
-        req = convert.score_request_from_columns(system, k, t, tau1, tau2, theta, kp, ki, kd)
+    def _simulate_request(
+        system, k, t, tau1, tau2, theta, kp, ki, kd, trajectories, decimate
+    ):
+        req = convert.score_request_from_columns(
+            system, k, t, tau1, tau2, theta, kp, ki, kd
+        )
         return pb.SimulateRequest(
-            items=[pb.SimulateItem(process=it.process, gains=it.gains) for it in req.items],
+            items=[
+                pb.SimulateItem(process=it.process, gains=it.gains) for it in req.items
+            ],
             trajectories=bool(trajectories),
             decimate=int(decimate),
         )
 
     @staticmethod
-    def _simulate_output(response: pb.SimulateResponse, trajectories: bool) -> dict[str, np.ndarray]:
+    def _simulate_output(
+        response: pb.SimulateResponse, trajectories: bool
+    ) -> dict[str, np.ndarray]:
         out = convert.result_columns(response.results)
         if trajectories:
             out["time"] = np.asarray(response.time)
             for name in ("y", "u", "e"):
                 out[name] = np.asarray(
-                    [list(getattr(r.trajectory, name)) for r in response.results], dtype=np.float64
+                    [list(getattr(r.trajectory, name)) for r in response.results],
+                    dtype=np.float64,
                 )
         return out
 
@@ -272,7 +310,9 @@ class RewardClient(_ClientBase):
         self._check(response)
         return response
 
-    def score_request(self, request: pb.ScoreRequest, timeout: float | None = None) -> pb.ScoreResponse:
+    def score_request(
+        self, request: pb.ScoreRequest, timeout: float | None = None
+    ) -> pb.ScoreResponse:
         """Send a ready-made ScoreRequest; returns the raw ScoreResponse."""
         return self._call("Score", request, timeout)
 
@@ -309,19 +349,46 @@ class RewardClient(_ClientBase):
                 "use RewardClient.simulate(..., trajectories=True) for y/u/e"
             )
         request = convert.score_request_from_columns(
-            system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion,
-            truncated=truncated, group_id=group_id,
+            system,
+            k,
+            t,
+            tau1,
+            tau2,
+            theta,
+            kp,
+            ki,
+            kd,
+            prev_iae,
+            completion,
+            truncated=truncated,
+            group_id=group_id,
         )
         response = self.score_request(request, timeout)
-        inputs = convert.echo_inputs(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion, truncated)
+        inputs = convert.echo_inputs(
+            system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion, truncated
+        )
         return self._score_output(response, inputs)
 
     def simulate(
-        self, system, k, t, tau1, tau2, theta, kp, ki, kd, *,
-        trajectories: bool = False, decimate: int = 1, timeout: float | None = None,
+        self,
+        system,
+        k,
+        t,
+        tau1,
+        tau2,
+        theta,
+        kp,
+        ki,
+        kd,
+        *,
+        trajectories: bool = False,
+        decimate: int = 1,
+        timeout: float | None = None,
     ) -> dict[str, np.ndarray]:
         """Metrics (and, with ``trajectories``, ``time`` [M], ``y``/``u``/``e`` [rows, M])."""
-        request = self._simulate_request(system, k, t, tau1, tau2, theta, kp, ki, kd, trajectories, decimate)
+        request = self._simulate_request(
+            system, k, t, tau1, tau2, theta, kp, ki, kd, trajectories, decimate
+        )
         response = self._call("Simulate", request, timeout)
         return self._simulate_output(response, trajectories)
 
@@ -354,7 +421,9 @@ class RewardClient(_ClientBase):
             except RewardRpcError as exc:
                 last = exc.code().name
             time.sleep(poll_s)
-        raise TimeoutError(f"reward server {self._address_text} not SERVING after {timeout} s ({last})")
+        raise TimeoutError(
+            f"reward server {self._address_text} not SERVING after {timeout} s ({last})"
+        )
 
     def close(self) -> None:
         with self._lock:
@@ -413,29 +482,75 @@ class AsyncRewardClient(_ClientBase):
         self._check(response)
         return response
 
-    async def score_request(self, request: pb.ScoreRequest, timeout: float | None = None) -> pb.ScoreResponse:
+    async def score_request(
+        self, request: pb.ScoreRequest, timeout: float | None = None
+    ) -> pb.ScoreResponse:
         return await self._call("Score", request, timeout)
 
     async def score(
-        self, system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, completion=None,
-        trajectories: bool = False, *, truncated=None, group_id=None, timeout=None,
+        self,
+        system,
+        k,
+        t,
+        tau1,
+        tau2,
+        theta,
+        kp,
+        ki,
+        kd,
+        prev_iae=None,
+        completion=None,
+        trajectories: bool = False,
+        *,
+        truncated=None,
+        group_id=None,
+        timeout=None,
     ) -> dict[str, np.ndarray]:
         """Awaitable :meth:`RewardClient.score`."""
         if trajectories:
-            raise ValueError("score(trajectories=True) is not sent over the wire; use simulate()")
+            raise ValueError(
+                "score(trajectories=True) is not sent over the wire; use simulate()"
+            )
         request = convert.score_request_from_columns(
-            system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion,
-            truncated=truncated, group_id=group_id,
+            system,
+            k,
+            t,
+            tau1,
+            tau2,
+            theta,
+            kp,
+            ki,
+            kd,
+            prev_iae,
+            completion,
+            truncated=truncated,
+            group_id=group_id,
         )
         response = await self.score_request(request, timeout)
-        inputs = convert.echo_inputs(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion, truncated)
+        inputs = convert.echo_inputs(
+            system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion, truncated
+        )
         return self._score_output(response, inputs)
 
     async def simulate(
-        self, system, k, t, tau1, tau2, theta, kp, ki, kd, *,
-        trajectories: bool = False, decimate: int = 1, timeout: float | None = None,
+        self,
+        system,
+        k,
+        t,
+        tau1,
+        tau2,
+        theta,
+        kp,
+        ki,
+        kd,
+        *,
+        trajectories: bool = False,
+        decimate: int = 1,
+        timeout: float | None = None,
     ) -> dict[str, np.ndarray]:
-        request = self._simulate_request(system, k, t, tau1, tau2, theta, kp, ki, kd, trajectories, decimate)
+        request = self._simulate_request(
+            system, k, t, tau1, tau2, theta, kp, ki, kd, trajectories, decimate
+        )
         response = await self._call("Simulate", request, timeout)
         return self._simulate_output(response, trajectories)
 

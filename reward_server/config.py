@@ -33,18 +33,24 @@ class ServerConfig:
     batching: bool = _opt(
         True, "coalesce concurrent requests; off runs one simulator call per request"
     )
-    max_items: int = _opt(4096, "most items one request may hold (INVALID_ARGUMENT above)")
+    max_items: int = _opt(
+        4096, "most items one request may hold (INVALID_ARGUMENT above)"
+    )
     max_message_bytes: int = _opt(
         64 * MiB, "largest request or response message, bytes (gRPC default is 4 MiB)"
     )
     dtype: str = _opt("float64", "simulation precision: float32 or float64")
     workers: int = _opt(
-        64, "RPC worker threads (concurrent calls in flight; they mostly wait on the batch)"
+        64,
+        "RPC worker threads (concurrent calls in flight; they mostly wait on the batch)",
     )
     max_concurrent_rpcs: int | None = _opt(
-        None, "refuse calls beyond this many in flight with RESOURCE_EXHAUSTED (default: no limit)"
+        None,
+        "refuse calls beyond this many in flight with RESOURCE_EXHAUSTED (default: no limit)",
     )
-    tls_cert: str | None = _opt(None, "PEM certificate chain file; with --tls-key serves TLS")
+    tls_cert: str | None = _opt(
+        None, "PEM certificate chain file; with --tls-key serves TLS"
+    )
     tls_key: str | None = _opt(None, "PEM private key file for --tls-cert")
     token: str | None = _opt(
         None,
@@ -52,7 +58,9 @@ class ServerConfig:
         "UNAUTHENTICATED (health and reflection stay open)",
     )
     sim_time: float = _opt(4000.0, "simulation horizon, s (paper: 4000)")
-    n_samples: int = _opt(40001, "samples per response including both ends (paper: 40001)")
+    n_samples: int = _opt(
+        40001, "samples per response including both ends (paper: 40001)"
+    )
     max_theta: float = _opt(
         200.0,
         "largest dead time a request may carry, s; fixes the compiled delay-buffer size",
@@ -66,7 +74,8 @@ class ServerConfig:
         10.0, "on SIGTERM/SIGINT, how long in-flight calls may take to finish, s"
     )
     summary_interval_s: float = _opt(
-        60.0, "period of the summary log line (calls, items, p50/p99 latency, batch fill), s"
+        60.0,
+        "period of the summary log line (calls, items, p50/p99 latency, batch fill), s",
     )
 
     def __post_init__(self) -> None:
@@ -80,17 +89,24 @@ class ServerConfig:
             ("sim_time", self.sim_time > 0, "> 0"),
             ("n_samples", self.n_samples >= 2, ">= 2"),
             ("max_theta", self.max_theta >= 0, ">= 0"),
-            ("lane_buckets", len(self.lane_buckets) > 0 and min(self.lane_buckets) >= 1,
-             "a non-empty list of positive sizes"),
+            (
+                "lane_buckets",
+                len(self.lane_buckets) > 0 and min(self.lane_buckets) >= 1,
+                "a non-empty list of positive sizes",
+            ),
             ("grace_s", self.grace_s >= 0, ">= 0"),
             ("summary_interval_s", self.summary_interval_s > 0, "> 0"),
         )
         for name, ok, want in checks:
             if not ok:
-                raise ValueError(f"ServerConfig.{name} must be {want}, got {getattr(self, name)!r}")
+                raise ValueError(
+                    f"ServerConfig.{name} must be {want}, got {getattr(self, name)!r}"
+                )
         if (self.tls_cert is None) != (self.tls_key is None):
             raise ValueError("ServerConfig.tls_cert and tls_key must be given together")
-        object.__setattr__(self, "lane_buckets", tuple(sorted(int(b) for b in self.lane_buckets)))
+        object.__setattr__(
+            self, "lane_buckets", tuple(sorted(int(b) for b in self.lane_buckets))
+        )
 
     @property
     def max_wait_s(self) -> float:

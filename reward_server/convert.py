@@ -75,7 +75,11 @@ def output_columns(
 ) -> tuple[str, ...]:
     """The keys of ``jaxsim.evaluate``'s output, in order: the inputs, the optional
     inputs that were given (echoed right after them), then the results."""
-    given = {"prev_iae": has_prev_iae, "completion": has_completion, "truncated": has_truncated}
+    given = {
+        "prev_iae": has_prev_iae,
+        "completion": has_completion,
+        "truncated": has_truncated,
+    }
     optional = [name for name in OPTIONAL_INPUT_COLUMNS if given[name]]
     return (*INPUT_COLUMNS, *optional, *METRIC_COLUMNS)
 
@@ -125,7 +129,12 @@ def echo_numbers(values: Any, n: int) -> np.ndarray:
     if arr.dtype == object:
         try:
             return np.array(
-                [np.nan if v is None or (isinstance(v, str) and not v.strip()) else float(v) for v in arr]
+                [
+                    np.nan
+                    if v is None or (isinstance(v, str) and not v.strip())
+                    else float(v)
+                    for v in arr
+                ]
             )
         except (TypeError, ValueError):
             return arr
@@ -133,14 +142,33 @@ def echo_numbers(values: Any, n: int) -> np.ndarray:
 
 
 def echo_inputs(
-    system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, completion=None, truncated=None
+    system,
+    k,
+    t,
+    tau1,
+    tau2,
+    theta,
+    kp,
+    ki,
+    kd,
+    prev_iae=None,
+    completion=None,
+    truncated=None,
 ) -> dict[str, np.ndarray]:
     """The input columns of ``jaxsim.evaluate``'s output, built the way it builds them."""
     system_col = np.asarray(system, dtype=object).reshape(-1)
     n = system_col.shape[0]
     out = {"system": system_col}
-    for name, v in (("k", k), ("t", t), ("tau1", tau1), ("tau2", tau2), ("theta", theta),
-                    ("kp", kp), ("ki", ki), ("kd", kd)):
+    for name, v in (
+        ("k", k),
+        ("t", t),
+        ("tau1", tau1),
+        ("tau2", tau2),
+        ("theta", theta),
+        ("kp", kp),
+        ("ki", ki),
+        ("kd", kd),
+    ):
         out[name] = echo_numbers(v, n)
     if prev_iae is not None:
         out["prev_iae"] = echo_numbers(prev_iae, n)
@@ -148,18 +176,23 @@ def echo_inputs(
         out["completion"] = np.asarray(completion, dtype=object).reshape(-1)
     if truncated is not None:
         out["truncated"] = np.asarray(
-            [as_bool(v) for v in np.asarray(truncated, dtype=object).reshape(-1)], dtype=bool
+            [as_bool(v) for v in np.asarray(truncated, dtype=object).reshape(-1)],
+            dtype=bool,
         )
     return out
 
 
-def _column(name: str, values: Any, n: int | None, dtype: Any = np.float64) -> np.ndarray:
+def _column(
+    name: str, values: Any, n: int | None, dtype: Any = np.float64
+) -> np.ndarray:
     if values is None:
         if n is None:
             raise ValueError(f"column {name!r} is missing")
         return np.full(n, np.nan) if dtype is np.float64 else np.zeros(n, dtype=dtype)
     if dtype is bool:
-        arr = np.asarray([as_bool(v) for v in np.asarray(values, dtype=object).reshape(-1)])
+        arr = np.asarray(
+            [as_bool(v) for v in np.asarray(values, dtype=object).reshape(-1)]
+        )
         return _column(name, arr, n, None)
     arr = np.asarray(values, dtype=dtype)
     if arr.ndim != 1:
@@ -247,7 +280,9 @@ def score_request_from_columns(
     return pb.ScoreRequest(items=items)
 
 
-def result_columns(results: Sequence[pb.ScoreResult] | Sequence[pb.SimulateResult]) -> dict[str, np.ndarray]:
+def result_columns(
+    results: Sequence[pb.ScoreResult] | Sequence[pb.SimulateResult],
+) -> dict[str, np.ndarray]:
     """Per-item results -> the metric/reward columns of ``jaxsim.evaluate`` (numpy)."""
     n = len(results)
     out: dict[str, list] = {}
@@ -314,7 +349,10 @@ def _check_count(n: int, limits: Limits) -> None:
 
 
 def _process_columns(
-    processes: Sequence[pb.Process], has_process: Sequence[bool], limits: Limits, prefix: str = "process"
+    processes: Sequence[pb.Process],
+    has_process: Sequence[bool],
+    limits: Limits,
+    prefix: str = "process",
 ) -> dict[str, np.ndarray]:
     """Validate processes; FOPDT rows get tau1 = tau2 = NaN, SOPDT rows t = NaN."""
     n = len(processes)
@@ -322,10 +360,14 @@ def _process_columns(
     if missing is not None:
         raise RequestError("missing", index=missing, field=prefix)
     types = np.fromiter((p.type for p in processes), dtype=np.int64, count=n)
-    bad = _first_bad((types != pb.PROCESS_TYPE_FOPDT) & (types != pb.PROCESS_TYPE_SOPDT))
+    bad = _first_bad(
+        (types != pb.PROCESS_TYPE_FOPDT) & (types != pb.PROCESS_TYPE_SOPDT)
+    )
     if bad is not None:
         code = int(types[bad])
-        name = pb.ProcessType.Name(code) if code in pb.ProcessType.values() else str(code)
+        name = (
+            pb.ProcessType.Name(code) if code in pb.ProcessType.values() else str(code)
+        )
         raise RequestError(
             f"{name} is not a process type; use PROCESS_TYPE_FOPDT or PROCESS_TYPE_SOPDT",
             index=bad,
@@ -333,7 +375,9 @@ def _process_columns(
         )
     fopdt = types == pb.PROCESS_TYPE_FOPDT
     cols = {
-        name: np.fromiter((getattr(p, name) for p in processes), dtype=np.float64, count=n)
+        name: np.fromiter(
+            (getattr(p, name) for p in processes), dtype=np.float64, count=n
+        )
         for name in ("k", "t", "tau1", "tau2", "theta")
     }
 
@@ -342,7 +386,9 @@ def _process_columns(
         bad = _first_bad(rows & ~(np.isfinite(v) & (v > 0)))
         if bad is not None:
             raise RequestError(
-                f"{float(v[bad])!r} must be finite and > 0", index=bad, field=f"{prefix}.{name}"
+                f"{float(v[bad])!r} must be finite and > 0",
+                index=bad,
+                field=f"{prefix}.{name}",
             )
 
     all_rows = np.ones(n, dtype=bool)
@@ -354,7 +400,9 @@ def _process_columns(
     bad = _first_bad(~(np.isfinite(theta) & (theta >= 0)))
     if bad is not None:
         raise RequestError(
-            f"{float(theta[bad])!r} must be finite and >= 0", index=bad, field=f"{prefix}.theta"
+            f"{float(theta[bad])!r} must be finite and >= 0",
+            index=bad,
+            field=f"{prefix}.theta",
         )
     bad = _first_bad(theta > limits.max_theta)
     if bad is not None:
@@ -371,7 +419,9 @@ def _process_columns(
     return {"system": system, **cols}
 
 
-def columns_from_score_request(request: pb.ScoreRequest, limits: Limits) -> dict[str, Any]:
+def columns_from_score_request(
+    request: pb.ScoreRequest, limits: Limits
+) -> dict[str, Any]:
     """Decode and validate a ScoreRequest into ``jaxsim.evaluate`` keyword columns.
 
     Returns a dict with the nine input columns, ``prev_iae`` (NaN where absent),
@@ -416,9 +466,13 @@ def columns_from_score_request(request: pb.ScoreRequest, limits: Limits) -> dict
     if bad is not None:
         j = int(np.flatnonzero(~np.isfinite(cur[bad]))[0])
         raise RequestError(
-            f"{float(cur[bad, j])!r} must be finite", index=bad, field=f"current.{('kp', 'ki', 'kd')[j]}"
+            f"{float(cur[bad, j])!r} must be finite",
+            index=bad,
+            field=f"current.{('kp', 'ki', 'kd')[j]}",
         )
-    bad = _first_bad(np.isnan(prev_iae) & np.asarray([it.HasField("prev_iae") for it in items]))
+    bad = _first_bad(
+        np.isnan(prev_iae) & np.asarray([it.HasField("prev_iae") for it in items])
+    )
     if bad is None:
         bad = _first_bad(prev_iae < 0)
     if bad is not None:
@@ -433,7 +487,9 @@ def columns_from_score_request(request: pb.ScoreRequest, limits: Limits) -> dict
     return cols
 
 
-def columns_from_simulate_request(request: pb.SimulateRequest, limits: Limits) -> dict[str, Any]:
+def columns_from_simulate_request(
+    request: pb.SimulateRequest, limits: Limits
+) -> dict[str, Any]:
     """Decode and validate a SimulateRequest into ``jaxsim.evaluate`` columns (gains rows)."""
     items = request.items
     n = len(items)
@@ -445,7 +501,9 @@ def columns_from_simulate_request(request: pb.SimulateRequest, limits: Limits) -
     if missing is not None:
         raise RequestError("missing", index=missing, field="gains")
     for g in ("kp", "ki", "kd"):
-        cols[g] = np.fromiter((getattr(it.gains, g) for it in items), dtype=np.float64, count=n)
+        cols[g] = np.fromiter(
+            (getattr(it.gains, g) for it in items), dtype=np.float64, count=n
+        )
     return cols
 
 
@@ -463,7 +521,9 @@ def _metrics_and_stability(out: Mapping[str, np.ndarray]) -> tuple[list, list]:
     m_cols = _lists(out, _METRICS_FIELDS)
     s_cols = _lists(out, _STABILITY_FIELDS)
     metrics = [pb.Metrics(**dict(zip(_METRICS_FIELDS, row))) for row in zip(*m_cols)]
-    stability = [pb.Stability(**dict(zip(_STABILITY_FIELDS, row))) for row in zip(*s_cols)]
+    stability = [
+        pb.Stability(**dict(zip(_STABILITY_FIELDS, row))) for row in zip(*s_cols)
+    ]
     return metrics, stability
 
 
@@ -483,7 +543,9 @@ def score_response_from_columns(
         for row in zip(*_lists(out, _COMPONENT_FIELDS))
     ]
     reward, success, failure = _lists(out, _TOP_FIELDS)
-    pkp, pki, pkd = (np.asarray(parsed[f"parsed_{g}"]).tolist() for g in ("kp", "ki", "kd"))
+    pkp, pki, pkd = (
+        np.asarray(parsed[f"parsed_{g}"]).tolist() for g in ("kp", "ki", "kd")
+    )
     results = [
         pb.ScoreResult(
             reward=reward[i],
@@ -515,7 +577,9 @@ def simulate_response_from_columns(
 ) -> pb.SimulateResponse:
     """Encode metrics (and optional y/u/e trajectories [rows, M]) as a SimulateResponse."""
     metrics, stability = _metrics_and_stability(out)
-    results = [pb.SimulateResult(metrics=m, stability=s) for m, s in zip(metrics, stability)]
+    results = [
+        pb.SimulateResult(metrics=m, stability=s) for m, s in zip(metrics, stability)
+    ]
     if trajectories is not None:
         for i, r in enumerate(results):
             r.trajectory.y.extend(trajectories["y"][i].tolist())

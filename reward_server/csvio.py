@@ -51,28 +51,40 @@ def read_input(path: str) -> tuple[dict[str, list], dict[str, Any]]:
     missing = [c for c in REQUIRED if c not in header]
     if missing:
         raise ValueError(f"{path}: missing required column(s): {', '.join(missing)}")
-    present = [c for c in convert.INPUT_COLUMNS if c in header] + [c for c in OPTIONAL if c in header]
+    present = [c for c in convert.INPUT_COLUMNS if c in header] + [
+        c for c in OPTIONAL if c in header
+    ]
     raw = {c: [row.get(c) for row in rows] for c in present}
-    cols: dict[str, Any] = {"system": [(v or "").strip().lower() for v in raw["system"]]}
+    cols: dict[str, Any] = {
+        "system": [(v or "").strip().lower() for v in raw["system"]]
+    }
     for name in _FLOAT_INPUTS:
         cells = raw.get(name, [None] * len(rows))
         cols[name] = np.array([_float(path, i, name, v) for i, v in enumerate(cells)])
     if "prev_iae" in raw:
-        cols["prev_iae"] = np.array([_float(path, i, "prev_iae", v) for i, v in enumerate(raw["prev_iae"])])
+        cols["prev_iae"] = np.array(
+            [_float(path, i, "prev_iae", v) for i, v in enumerate(raw["prev_iae"])]
+        )
     if "completion" in raw:
-        cols["completion"] = [v if (v is not None and v.strip()) else None for v in raw["completion"]]
+        cols["completion"] = [
+            v if (v is not None and v.strip()) else None for v in raw["completion"]
+        ]
     if "truncated" in raw:
         flags = []
         for i, v in enumerate(raw["truncated"]):
             try:
                 flags.append(convert.as_bool(v))
             except ValueError as exc:
-                raise ValueError(f"{path}: data row {i + 1}: column 'truncated': {exc}") from None
+                raise ValueError(
+                    f"{path}: data row {i + 1}: column 'truncated': {exc}"
+                ) from None
         cols["truncated"] = np.array(flags, dtype=bool)
     return raw, cols
 
 
-def score_in_chunks(client: Any, cols: Mapping[str, Any], chunk: int) -> dict[str, np.ndarray]:
+def score_in_chunks(
+    client: Any, cols: Mapping[str, Any], chunk: int
+) -> dict[str, np.ndarray]:
     """``client.score`` over slices of at most ``chunk`` rows, concatenated in order."""
     n = len(cols["system"])
     if n == 0:
@@ -85,7 +97,9 @@ def score_in_chunks(client: Any, cols: Mapping[str, Any], chunk: int) -> dict[st
             piece = {name: v[start : start + chunk] for name, v in cols.items()}
             parts.append(client.score(**piece))
             bar.update(len(piece["system"]))
-    return {key: np.concatenate([np.asarray(p[key]) for p in parts]) for key in parts[0]}
+    return {
+        key: np.concatenate([np.asarray(p[key]) for p in parts]) for key in parts[0]
+    }
 
 
 def _cell(v: Any) -> str:
@@ -102,9 +116,15 @@ def _cell(v: Any) -> str:
     return str(v)
 
 
-def write_output(path: str, raw: Mapping[str, list], out: Mapping[str, np.ndarray]) -> None:
+def write_output(
+    path: str, raw: Mapping[str, list], out: Mapping[str, np.ndarray]
+) -> None:
     """Write OUT.csv: the inputs as given, the optional inputs present, then the results."""
-    names = list(convert.INPUT_COLUMNS) + [c for c in OPTIONAL if c in raw] + list(convert.METRIC_COLUMNS)
+    names = (
+        list(convert.INPUT_COLUMNS)
+        + [c for c in OPTIONAL if c in raw]
+        + list(convert.METRIC_COLUMNS)
+    )
     n = len(out["reward"])
     with open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)

@@ -97,12 +97,16 @@ class RewardServer:
             ("grpc.so_reuseport", 0),
         ]
         self.grpc_server = grpc.server(
-            futures.ThreadPoolExecutor(max_workers=cfg.workers, thread_name_prefix="reward-rpc"),
+            futures.ThreadPoolExecutor(
+                max_workers=cfg.workers, thread_name_prefix="reward-rpc"
+            ),
             interceptors=[_TokenInterceptor(cfg.token)] if cfg.token else [],
             options=options,
             maximum_concurrent_rpcs=cfg.max_concurrent_rpcs,
         )
-        service.pb_grpc.add_RewardServiceServicer_to_server(self.servicer, self.grpc_server)
+        service.pb_grpc.add_RewardServiceServicer_to_server(
+            self.servicer, self.grpc_server
+        )
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc_server)
         self._service_names = (service.SERVICE_NAME, health.SERVICE_NAME)
         reflection.enable_server_reflection(
@@ -111,7 +115,9 @@ class RewardServer:
         for name in ("", service.SERVICE_NAME):
             self.health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
         if cfg.tls_cert:
-            creds = grpc.ssl_server_credentials([(_read(cfg.tls_key), _read(cfg.tls_cert))])
+            creds = grpc.ssl_server_credentials(
+                [(_read(cfg.tls_key), _read(cfg.tls_cert))]
+            )
             self.port = self.grpc_server.add_secure_port(address, creds)
         else:
             self.port = self.grpc_server.add_insecure_port(address)
@@ -167,9 +173,9 @@ class RewardServer:
         """Block until health is SERVING; raise if the warm-up failed."""
         self._warm_done.wait(timeout)
         if self.warmup_error is not None:
-            raise RuntimeError(f"reward server warm-up failed: {self.warmup_error!r}") from (
-                self.warmup_error
-            )
+            raise RuntimeError(
+                f"reward server warm-up failed: {self.warmup_error!r}"
+            ) from (self.warmup_error)
         return self._serving.is_set()
 
     def stop(self, grace: float | None = None) -> threading.Event:
@@ -217,7 +223,9 @@ class RewardServer:
         return line
 
 
-def create_server(address: str, cfg: ServerConfig | None = None) -> tuple[RewardServer, int]:
+def create_server(
+    address: str, cfg: ServerConfig | None = None
+) -> tuple[RewardServer, int]:
     """Build (not start) a reward server bound to ``address``; port 0 picks a free one."""
     server = RewardServer(address, cfg or ServerConfig())
     return server, server.port
@@ -243,7 +251,9 @@ def serve(address: str, cfg: ServerConfig) -> int:
         if not stop.is_set():
             print(f"listening on {server.address}", flush=True)
         stop.wait()
-        log.info("signal received: draining in-flight calls (grace %.1f s)", cfg.grace_s)
+        log.info(
+            "signal received: draining in-flight calls (grace %.1f s)", cfg.grace_s
+        )
         server.stop(cfg.grace_s).wait(cfg.grace_s + 10.0)
         server.log_summary()
         return 0

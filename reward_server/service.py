@@ -41,7 +41,9 @@ def eval_config(cfg: ServerConfig) -> jaxsim.EvalConfig:
     )
 
 
-def settings_messages(config: jaxsim.EvalConfig) -> tuple[pb.SimSettings, pb.CriteriaSettings]:
+def settings_messages(
+    config: jaxsim.EvalConfig,
+) -> tuple[pb.SimSettings, pb.CriteriaSettings]:
     sim, crit = config.sim, config.criteria
     return (
         pb.SimSettings(
@@ -50,19 +52,26 @@ def settings_messages(config: jaxsim.EvalConfig) -> tuple[pb.SimSettings, pb.Cri
             setpoint=sim.setpoint,
             y_bound=sim.y_bound,
             dtype=config.dtype,
-            max_theta=float(config.max_theta) if config.max_theta is not None else math.nan,
+            max_theta=float(config.max_theta)
+            if config.max_theta is not None
+            else math.nan,
             features=config.features,
             sample_interval=config.sample_interval or 0.0,
             n_grid=config.n_grid,
             n_bisect=config.n_bisect,
         ),
         pb.CriteriaSettings(
-            **{f.name: getattr(crit, f.name) for f in pb.CriteriaSettings.DESCRIPTOR.fields}
+            **{
+                f.name: getattr(crit, f.name)
+                for f in pb.CriteriaSettings.DESCRIPTOR.fields
+            }
         ),
     )
 
 
-def evaluate_columns(columns: dict[str, Any], config: jaxsim.EvalConfig) -> dict[str, Any]:
+def evaluate_columns(
+    columns: dict[str, Any], config: jaxsim.EvalConfig
+) -> dict[str, Any]:
     """One ``jaxsim.evaluate`` call on decoded columns (the batcher's evaluate_fn)."""
     completion = columns["completion"]
     has_completion = any(c is not None for c in completion)
@@ -86,8 +95,13 @@ def evaluate_columns(columns: dict[str, Any], config: jaxsim.EvalConfig) -> dict
 def parsed_gains(columns: dict[str, Any], out: dict[str, Any]) -> dict[str, np.ndarray]:
     """The gains each row was scored with: parsed from its completion, or its own."""
     if all(f"parsed_{g}" in out for g in ("kp", "ki", "kd")):
-        return {f"parsed_{g}": np.asarray(out[f"parsed_{g}"]) for g in ("kp", "ki", "kd")}
-    parsed = {f"parsed_{g}": np.array(columns[g], dtype=np.float64) for g in ("kp", "ki", "kd")}
+        return {
+            f"parsed_{g}": np.asarray(out[f"parsed_{g}"]) for g in ("kp", "ki", "kd")
+        }
+    parsed = {
+        f"parsed_{g}": np.array(columns[g], dtype=np.float64)
+        for g in ("kp", "ki", "kd")
+    }
     for i, text in enumerate(columns["completion"]):
         if text is not None:
             p = jaxsim.parse_completion(text, truncated=bool(columns["truncated"][i]))
@@ -127,7 +141,9 @@ class CallStats:
 class RewardServicer(pb_grpc.RewardServiceServicer):
     """Dispatches Score and Simulate; the work is in convert, batching and jaxsim."""
 
-    def __init__(self, cfg: ServerConfig, batcher: MicroBatcher, config: jaxsim.EvalConfig):
+    def __init__(
+        self, cfg: ServerConfig, batcher: MicroBatcher, config: jaxsim.EvalConfig
+    ):
         self.cfg = cfg
         self.batcher = batcher
         self.config = config
@@ -139,7 +155,9 @@ class RewardServicer(pb_grpc.RewardServiceServicer):
     # ---------------------------------------------------------------- helpers
     def _check_ready(self, context: grpc.ServicerContext) -> None:
         if not self.ready.is_set():
-            context.abort(grpc.StatusCode.UNAVAILABLE, "warming up: compiling the lane buckets")
+            context.abort(
+                grpc.StatusCode.UNAVAILABLE, "warming up: compiling the lane buckets"
+            )
 
     @staticmethod
     def _deadline(context: grpc.ServicerContext) -> float | None:
@@ -153,7 +171,9 @@ class RewardServicer(pb_grpc.RewardServiceServicer):
             return handle.result(timeout=remaining)
         except TimeoutError:
             handle.cancel()
-            context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, f"{what}: deadline exceeded")
+            context.abort(
+                grpc.StatusCode.DEADLINE_EXCEEDED, f"{what}: deadline exceeded"
+            )
         except JobDropped as exc:
             code = (
                 grpc.StatusCode.CANCELLED
@@ -163,7 +183,9 @@ class RewardServicer(pb_grpc.RewardServiceServicer):
             context.abort(code, f"{what}: {exc.reason} before the simulation ran")
         except Exception as exc:  # an error inside jaxsim: report, do not hide
             log.exception("%s failed", what)
-            context.abort(grpc.StatusCode.INTERNAL, f"{what}: {type(exc).__name__}: {exc}")
+            context.abort(
+                grpc.StatusCode.INTERNAL, f"{what}: {type(exc).__name__}: {exc}"
+            )
 
     def _decode(self, fn, request, context: grpc.ServicerContext) -> dict[str, Any]:
         try:
@@ -175,10 +197,19 @@ class RewardServicer(pb_grpc.RewardServiceServicer):
         dt = time.perf_counter() - t0
         self.stats.record(n, dt, ok)
         if log.isEnabledFor(logging.DEBUG):
-            log.debug("%s items=%d ok=%s %.1f ms peer=%s", method, n, ok, dt * 1e3, context.peer())
+            log.debug(
+                "%s items=%d ok=%s %.1f ms peer=%s",
+                method,
+                n,
+                ok,
+                dt * 1e3,
+                context.peer(),
+            )
 
     # ---------------------------------------------------------------- RPCs
-    def Score(self, request: pb.ScoreRequest, context: grpc.ServicerContext) -> pb.ScoreResponse:
+    def Score(
+        self, request: pb.ScoreRequest, context: grpc.ServicerContext
+    ) -> pb.ScoreResponse:
         t0 = time.perf_counter()
         ok = False
         try:
@@ -228,7 +259,9 @@ class RewardServicer(pb_grpc.RewardServiceServicer):
             out = self._wait(handle, context, "Simulate")
             time_grid, traj = None, None
             if traj_handle is not None:
-                time_grid, traj = self._wait(traj_handle, context, "Simulate trajectories")
+                time_grid, traj = self._wait(
+                    traj_handle, context, "Simulate trajectories"
+                )
             resp = convert.simulate_response_from_columns(
                 out,
                 time=time_grid,
@@ -259,4 +292,6 @@ class RewardServicer(pb_grpc.RewardServiceServicer):
         tr = jaxsim.simulate_trajectories(
             *(cols[key] for key in keys), config=self.config, decimate=decimate
         )
-        return np.asarray(tr.time), {name: np.asarray(getattr(tr, name)) for name in ("y", "u", "e")}
+        return np.asarray(tr.time), {
+            name: np.asarray(getattr(tr, name)) for name in ("y", "u", "e")
+        }

@@ -40,7 +40,10 @@ def completion_text(completion: Any) -> str:
         completion = [completion]
     if isinstance(completion, Sequence):
         for message in reversed(completion):
-            if isinstance(message, dict) and message.get("role", "assistant") == "assistant":
+            if (
+                isinstance(message, dict)
+                and message.get("role", "assistant") == "assistant"
+            ):
                 content = message.get("content", "")
                 if isinstance(content, str):
                     return content
@@ -54,7 +57,9 @@ def completion_text(completion: Any) -> str:
     )
 
 
-def _float_column(kwargs: dict[str, Any], name: str, n: int, required: bool) -> np.ndarray:
+def _float_column(
+    kwargs: dict[str, Any], name: str, n: int, required: bool
+) -> np.ndarray:
     values = kwargs.get(name)
     if values is None:
         if required:
@@ -64,8 +69,12 @@ def _float_column(kwargs: dict[str, Any], name: str, n: int, required: bool) -> 
             )
         return np.full(n, np.nan)
     if len(values) != n:
-        raise ValueError(f"dataset column {name!r} has {len(values)} rows, expected {n}")
-    return np.asarray([np.nan if v is None else float(v) for v in values], dtype=np.float64)
+        raise ValueError(
+            f"dataset column {name!r} has {len(values)} rows, expected {n}"
+        )
+    return np.asarray(
+        [np.nan if v is None else float(v) for v in values], dtype=np.float64
+    )
 
 
 class _PIDRewardBase:
@@ -92,7 +101,9 @@ class _PIDRewardBase:
             expected_reward_version, max_attempts, ...).
         """
         if max_completion_length < 1:
-            raise ValueError(f"max_completion_length must be >= 1, got {max_completion_length!r}")
+            raise ValueError(
+                f"max_completion_length must be >= 1, got {max_completion_length!r}"
+            )
         self.address = address
         self.timeout = timeout
         self.max_completion_length = int(max_completion_length)
@@ -110,7 +121,9 @@ class _PIDRewardBase:
         state["_client"] = None
         return state
 
-    def truncated(self, completion_ids: Sequence[Sequence[int]] | None, n: int) -> np.ndarray:
+    def truncated(
+        self, completion_ids: Sequence[Sequence[int]] | None, n: int
+    ) -> np.ndarray:
         if completion_ids is None:
             return np.zeros(n, dtype=bool)
         out = np.zeros(n, dtype=bool)
@@ -127,12 +140,18 @@ class _PIDRewardBase:
         n = len(completions)
         system = kwargs.get("system")
         if system is None:
-            raise KeyError("reward function needs the dataset column 'system' (fopdt/sopdt)")
+            raise KeyError(
+                "reward function needs the dataset column 'system' (fopdt/sopdt)"
+            )
         if len(system) != n:
-            raise ValueError(f"dataset column 'system' has {len(system)} rows, expected {n}")
+            raise ValueError(
+                f"dataset column 'system' has {len(system)} rows, expected {n}"
+            )
         cols: dict[str, Any] = {"system": [str(s).lower() for s in system]}
         for name in ("k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd"):
-            cols[name] = _float_column(kwargs, name, n, required=name in REQUIRED_COLUMNS)
+            cols[name] = _float_column(
+                kwargs, name, n, required=name in REQUIRED_COLUMNS
+            )
         cols["prev_iae"] = _float_column(kwargs, "prev_iae", n, required=False)
         cols["completion"] = [completion_text(c) for c in completions]
         cols["truncated"] = self.truncated(completion_ids, n)
@@ -152,7 +171,9 @@ class _PIDRewardBase:
     def _log(out: dict[str, np.ndarray], kwargs: dict[str, Any]) -> list[float]:
         rewards = out["reward"]
         if not np.all(np.isfinite(rewards)):
-            raise RewardServerError(f"reward server returned non-finite rewards: {rewards.tolist()}")
+            raise RewardServerError(
+                f"reward server returned non-finite rewards: {rewards.tolist()}"
+            )
         log_metric = kwargs.get("log_metric")
         if callable(log_metric):
             log_metric("pid_reward/safe", float(np.mean(out["failure_reason"] == "")))
@@ -168,10 +189,14 @@ class PIDRewardFunction(_PIDRewardBase):
 
     def _client_(self) -> RewardClient:
         if self._client is None:
-            self._client = RewardClient(self.address, timeout=self.timeout, **self.client_kwargs)
+            self._client = RewardClient(
+                self.address, timeout=self.timeout, **self.client_kwargs
+            )
         return self._client
 
-    def __call__(self, prompts=None, completions=None, completion_ids=None, **kwargs: Any) -> list[float]:
+    def __call__(
+        self, prompts=None, completions=None, completion_ids=None, **kwargs: Any
+    ) -> list[float]:
         cols = self._columns(prompts, completions, completion_ids, kwargs)
         try:
             out = self._client_().score(**cols)
@@ -187,10 +212,14 @@ class AsyncPIDRewardFunction(_PIDRewardBase):
 
     def _client_(self) -> AsyncRewardClient:
         if self._client is None:
-            self._client = AsyncRewardClient(self.address, timeout=self.timeout, **self.client_kwargs)
+            self._client = AsyncRewardClient(
+                self.address, timeout=self.timeout, **self.client_kwargs
+            )
         return self._client
 
-    async def __call__(self, prompts=None, completions=None, completion_ids=None, **kwargs: Any) -> list[float]:
+    async def __call__(
+        self, prompts=None, completions=None, completion_ids=None, **kwargs: Any
+    ) -> list[float]:
         cols = self._columns(prompts, completions, completion_ids, kwargs)
         try:
             out = await self._client_().score(**cols)

@@ -31,22 +31,63 @@ def _args(argv=None) -> argparse.Namespace:
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--sim-time", type=float, default=4000.0, help="simulation horizon, s (paper: 4000)")
-    p.add_argument("--n-samples", type=int, default=40001, help="samples per response (paper: 40001)")
-    p.add_argument("--dtype", choices=("float32", "float64"), default="float64", help="simulation precision")
-    p.add_argument("--clients", type=int, default=5, help="concurrent clients of the GRPO-shaped load")
-    p.add_argument("--candidates", type=int, default=16, help="candidates per client call (GRPO-shaped)")
-    p.add_argument("--steps", type=int, default=20, help="training steps measured per GRPO-shaped row")
-    p.add_argument("--sweep-items", type=int, default=4096, help="items per call of the sweep load")
-    p.add_argument("--sweep-calls", type=int, default=3, help="calls measured per sweep row")
-    p.add_argument("--max-wait-ms", type=float, default=5.0, help="micro-batching wait of the batching server")
+    p.add_argument(
+        "--sim-time",
+        type=float,
+        default=4000.0,
+        help="simulation horizon, s (paper: 4000)",
+    )
+    p.add_argument(
+        "--n-samples",
+        type=int,
+        default=40001,
+        help="samples per response (paper: 40001)",
+    )
+    p.add_argument(
+        "--dtype",
+        choices=("float32", "float64"),
+        default="float64",
+        help="simulation precision",
+    )
+    p.add_argument(
+        "--clients",
+        type=int,
+        default=5,
+        help="concurrent clients of the GRPO-shaped load",
+    )
+    p.add_argument(
+        "--candidates",
+        type=int,
+        default=16,
+        help="candidates per client call (GRPO-shaped)",
+    )
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=20,
+        help="training steps measured per GRPO-shaped row",
+    )
+    p.add_argument(
+        "--sweep-items", type=int, default=4096, help="items per call of the sweep load"
+    )
+    p.add_argument(
+        "--sweep-calls", type=int, default=3, help="calls measured per sweep row"
+    )
+    p.add_argument(
+        "--max-wait-ms",
+        type=float,
+        default=5.0,
+        help="micro-batching wait of the batching server",
+    )
     p.add_argument(
         "--lane-buckets",
         default="16,80,256,1024,4096",
         help="compiled batch sizes of the servers and the in-process baseline (80 = one "
         "GRPO step of 5 x 16)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of the random plants and gains")
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the random plants and gains"
+    )
     return p.parse_args(argv)
 
 
@@ -69,9 +110,22 @@ def _cases(n: int, rng: np.random.Generator, completions: bool, group: int = 1):
     system = np.where(sopdt, "sopdt", "fopdt").astype(object)
     kp, ki, kd = jaxsim.imc_gains(system, k, t, tau1, tau2, theta, style="balanced")
     scale = np.exp(rng.normal(0.0, 0.6, (3, n)))
-    cand = np.asarray(kp) * scale[0], np.asarray(ki) * scale[1], np.asarray(kd) * scale[2]
-    cols = dict(system=system, k=k, t=t, tau1=tau1, tau2=tau2, theta=theta,
-                kp=np.asarray(kp), ki=np.asarray(ki), kd=np.asarray(kd))
+    cand = (
+        np.asarray(kp) * scale[0],
+        np.asarray(ki) * scale[1],
+        np.asarray(kd) * scale[2],
+    )
+    cols = dict(
+        system=system,
+        k=k,
+        t=t,
+        tau1=tau1,
+        tau2=tau2,
+        theta=theta,
+        kp=np.asarray(kp),
+        ki=np.asarray(ki),
+        kd=np.asarray(kd),
+    )
     if completions:
         cols["prev_iae"] = rng.uniform(10.0, 200.0, n)
         cols["completion"] = [jaxsim.format_gains(a, b, c) for a, b, c in zip(*cand)]
@@ -142,8 +196,12 @@ def _sweep(call, cols: dict, calls: int) -> dict:
         call(cols)
         lat.append(time.perf_counter() - t0)
     n = len(cols["k"])
-    return {"cand_per_s": n / statistics.mean(lat), "p50": _pct(lat, 50), "p99": _pct(lat, 99),
-            "min_s": min(lat)}
+    return {
+        "cand_per_s": n / statistics.mean(lat),
+        "p50": _pct(lat, 50),
+        "p99": _pct(lat, 99),
+        "min_s": min(lat),
+    }
 
 
 def main(argv=None) -> int:
@@ -161,24 +219,39 @@ def main(argv=None) -> int:
     from reward_server.service import eval_config
 
     buckets = tuple(int(b) for b in args.lane_buckets.split(","))
-    base = dict(sim_time=args.sim_time, n_samples=args.n_samples, dtype=args.dtype,
-                lane_buckets=buckets, max_items=max(buckets), max_batch_lanes=max(buckets),
-                max_wait_ms=args.max_wait_ms, summary_interval_s=3600.0)
+    base = dict(
+        sim_time=args.sim_time,
+        n_samples=args.n_samples,
+        dtype=args.dtype,
+        lane_buckets=buckets,
+        max_items=max(buckets),
+        max_batch_lanes=max(buckets),
+        max_wait_ms=args.max_wait_ms,
+        summary_interval_s=3600.0,
+    )
     cfg_on = ServerConfig(**base)
     cfg_off = ServerConfig(**{**base, "batching": False})
     config = eval_config(cfg_on)
 
-    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), cores: {os.cpu_count()}, "
-          f"dtype: {args.dtype}, horizon: {args.sim_time:g} s / {args.n_samples} samples")
-    print(f"jax {jax.__version__}, grpcio {grpc.__version__}, numpy {np.__version__}, "
-          f"python {platform.python_version()}; lane buckets {list(buckets)}")
+    print(
+        f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), cores: {os.cpu_count()}, "
+        f"dtype: {args.dtype}, horizon: {args.sim_time:g} s / {args.n_samples} samples"
+    )
+    print(
+        f"jax {jax.__version__}, grpcio {grpc.__version__}, numpy {np.__version__}, "
+        f"python {platform.python_version()}; lane buckets {list(buckets)}"
+    )
 
     t0 = time.perf_counter()
     jaxsim.warmup(config)
-    print(f"compile (jaxsim.warmup, {len(buckets)} buckets): {time.perf_counter() - t0:.1f} s")
+    print(
+        f"compile (jaxsim.warmup, {len(buckets)} buckets): {time.perf_counter() - t0:.1f} s"
+    )
 
     rng = np.random.default_rng(args.seed)
-    grpo_cols = _cases(args.clients * args.candidates * 8, rng, completions=True, group=4)
+    grpo_cols = _cases(
+        args.clients * args.candidates * 8, rng, completions=True, group=4
+    )
     sweep_cols = _cases(args.sweep_items, rng, completions=False)
 
     def inproc(cols):
@@ -187,18 +260,33 @@ def main(argv=None) -> int:
     grpo_label = f"GRPO {args.clients}x{args.candidates}"
     sweep_label = f"sweep {args.sweep_items}"
     rows = []
-    rows.append((grpo_label, "in-process, 16 per call (5 threads)",
-                 _grpo(inproc, grpo_cols, args.clients, args.candidates, args.steps)))
+    rows.append(
+        (
+            grpo_label,
+            "in-process, 16 per call (5 threads)",
+            _grpo(inproc, grpo_cols, args.clients, args.candidates, args.steps),
+        )
+    )
 
     def inproc_step(cols):  # one 80-candidate call per step, the in-process best case
         return jaxsim.evaluate(**cols, config=config)
 
-    rows.append((grpo_label, "in-process, whole step in one call",
-                 _grpo(inproc_step, grpo_cols, 1, args.clients * args.candidates, args.steps)))
+    rows.append(
+        (
+            grpo_label,
+            "in-process, whole step in one call",
+            _grpo(
+                inproc_step, grpo_cols, 1, args.clients * args.candidates, args.steps
+            ),
+        )
+    )
 
     sweep_inproc = _sweep(inproc, sweep_cols, args.sweep_calls)
 
-    for label, cfg in (("server, batching on", cfg_on), ("server, batching off", cfg_off)):
+    for label, cfg in (
+        ("server, batching on", cfg_on),
+        ("server, batching off", cfg_off),
+    ):
         srv, _ = create_server("127.0.0.1:0", cfg)
         srv.start()
         srv.wait_until_serving(3600)
@@ -213,33 +301,51 @@ def main(argv=None) -> int:
                     _local.c = next(_pool)
             return _local.c.score(**cols)
 
-        rows.append((grpo_label, label, _grpo(wire, grpo_cols, args.clients, args.candidates, args.steps)))
+        rows.append(
+            (
+                grpo_label,
+                label,
+                _grpo(wire, grpo_cols, args.clients, args.candidates, args.steps),
+            )
+        )
         if cfg.batching:
             rows.append((sweep_label, "in-process", sweep_inproc))
             sweep_client = RewardClient(srv.address, timeout=3600)
             sweep_call = lambda c, _c=sweep_client: _c.score(**c)  # noqa: E731
-            rows.append((sweep_label, label, _sweep(sweep_call, sweep_cols, args.sweep_calls)))
+            rows.append(
+                (sweep_label, label, _sweep(sweep_call, sweep_cols, args.sweep_calls))
+            )
             sweep_client.close()
         for c in clients:
             c.close()
         srv.stop(0).wait(30)
 
     print()
-    print("| load | path | candidates/s | call p50 (ms) | call p99 (ms) | step p99 (ms) |")
+    print(
+        "| load | path | candidates/s | call p50 (ms) | call p99 (ms) | step p99 (ms) |"
+    )
     print("| --- | --- | ---: | ---: | ---: | ---: |")
     for load, path, r in rows:
         step = f"{r['step_p99']:.0f}" if "step_p99" in r else "-"
-        print(f"| {load} | {path} | {r['cand_per_s']:.0f} | {r['p50']:.0f} | {r['p99']:.0f} | {step} |")
+        print(
+            f"| {load} | {path} | {r['cand_per_s']:.0f} | {r['p50']:.0f} | {r['p99']:.0f} | {step} |"
+        )
     by = {(load, path): r for load, path, r in rows}
     on = by[(grpo_label, "server, batching on")]
     off = by[(grpo_label, "server, batching off")]
     wire_sweep = by[(sweep_label, "server, batching on")]
     overhead = wire_sweep["min_s"] / sweep_inproc["min_s"] - 1.0
     print()
-    print(f"micro-batching speed-up (GRPO-shaped, on / off): {on['cand_per_s'] / off['cand_per_s']:.2f}x  (target >= 4x)")
-    print(f"wire overhead, {args.sweep_items}-item calls (best of {args.sweep_calls}): {100 * overhead:.1f} %  (target <= 20 %)")
-    print(f"p99 of one {args.clients * args.candidates}-candidate training step (batching on): "
-          f"{on['step_p99']:.0f} ms  (target < 250 ms)")
+    print(
+        f"micro-batching speed-up (GRPO-shaped, on / off): {on['cand_per_s'] / off['cand_per_s']:.2f}x  (target >= 4x)"
+    )
+    print(
+        f"wire overhead, {args.sweep_items}-item calls (best of {args.sweep_calls}): {100 * overhead:.1f} %  (target <= 20 %)"
+    )
+    print(
+        f"p99 of one {args.clients * args.candidates}-candidate training step (batching on): "
+        f"{on['step_p99']:.0f} ms  (target < 250 ms)"
+    )
     return 0
 
 

@@ -67,12 +67,31 @@ def grid() -> dict[str, object]:
             rows.append((*plant, *gains, prev, comp, truncated))
     # Loops whose simulation stays bounded over the short horizon although they are
     # unstable: reached only by the Routh gate (Padé) or the exact-delay margin.
-    rows.append(("fopdt", 1.0, 2000.0, np.nan, np.nan, 200.0, 25.0, 0.0, 0.0, 10.0, None, False))
-    rows.append(("fopdt", 1.0, 50.0, np.nan, np.nan, 20.0, 4.716341116036566, 0.0, 0.0, 10.0, None, False))
+    rows.append(
+        ("fopdt", 1.0, 2000.0, np.nan, np.nan, 200.0, 25.0, 0.0, 0.0, 10.0, None, False)
+    )
+    rows.append(
+        (
+            "fopdt",
+            1.0,
+            50.0,
+            np.nan,
+            np.nan,
+            20.0,
+            4.716341116036566,
+            0.0,
+            0.0,
+            10.0,
+            None,
+            False,
+        )
+    )
     cols = list(zip(*rows))
     names = ("system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd")
-    out: dict[str, object] = {n: np.asarray(c, dtype=object if n == "system" else np.float64)
-                              for n, c in zip(names, cols[:9])}
+    out: dict[str, object] = {
+        n: np.asarray(c, dtype=object if n == "system" else np.float64)
+        for n, c in zip(names, cols[:9])
+    }
     out["system"] = list(cols[0])
     out["prev_iae"] = np.asarray(cols[9], dtype=np.float64)
     out["completion"] = list(cols[10])
@@ -100,6 +119,8 @@ def assert_same_output(wire: dict, local: dict, what: str = "") -> None:
         a, b = np.asarray(wire[key]), np.asarray(local[key])
         assert a.shape == b.shape, (what, key, a.shape, b.shape)
         if np.issubdtype(b.dtype, np.floating):
-            np.testing.assert_allclose(a, b, rtol=RTOL, atol=ATOL, equal_nan=True, err_msg=f"{what} {key}")
+            np.testing.assert_allclose(
+                a, b, rtol=RTOL, atol=ATOL, equal_nan=True, err_msg=f"{what} {key}"
+            )
         else:
             assert a.tolist() == b.tolist(), (what, key)

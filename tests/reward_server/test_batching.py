@@ -17,7 +17,9 @@ from reward_server.batching import JobDropped, MicroBatcher, padded_size, split_
 class RecordingFn:
     """Row-wise function (y = 2x + row-independent constant) that records call sizes."""
 
-    def __init__(self, gate: threading.Event | None = None, poison: float | None = None):
+    def __init__(
+        self, gate: threading.Event | None = None, poison: float | None = None
+    ):
         self.sizes: list[int] = []
         self.seen: list[np.ndarray] = []
         self.gate = gate
@@ -33,7 +35,11 @@ class RecordingFn:
             raise FloatingPointError("poisoned row")
         self.sizes.append(len(x))
         self.seen.append(x.copy())
-        return {"y": 2 * x + 1, "label": np.asarray(cols["label"]), "grid": np.arange(3.0)}
+        return {
+            "y": 2 * x + 1,
+            "label": np.asarray(cols["label"]),
+            "grid": np.arange(3.0),
+        }
 
 
 def _job(n, start):
@@ -44,7 +50,14 @@ def _job(n, start):
 def test_padded_size():
     buckets = (16, 64, 256)
     assert [padded_size(n, buckets) for n in (1, 16, 17, 64, 65, 256, 257, 600)] == [
-        16, 16, 64, 64, 256, 256, 512, 768,
+        16,
+        16,
+        64,
+        64,
+        256,
+        256,
+        512,
+        768,
     ]
 
 
@@ -81,7 +94,11 @@ def test_concurrent_jobs_are_coalesced_and_each_gets_its_own_rows():
         assert sum(fn.sizes) == sum(5 + i for i in range(8))
         assert len(fn.sizes) < 8  # at least two jobs shared a call
         stats = b.take_stats()
-        assert stats.jobs == 8 and stats.rows == sum(fn.sizes) and stats.calls == len(fn.sizes)
+        assert (
+            stats.jobs == 8
+            and stats.rows == sum(fn.sizes)
+            and stats.calls == len(fn.sizes)
+        )
         assert 0 < stats.fill <= 1
     finally:
         b.stop(5)
@@ -136,7 +153,9 @@ def test_cancelled_and_expired_jobs_are_dropped_before_the_call():
         time.sleep(0.05)  # let the deadline pass while the worker is busy
         gate.set()
         blocker.result(5)
-        np.testing.assert_array_equal(kept.result(5)["y"], 2 * np.array([900.0, 901.0]) + 1)
+        np.testing.assert_array_equal(
+            kept.result(5)["y"], 2 * np.array([900.0, 901.0]) + 1
+        )
         with pytest.raises(JobDropped, match="cancelled"):
             cancelled.result(5)
         with pytest.raises(JobDropped, match="deadline"):
@@ -160,8 +179,12 @@ def test_a_failing_job_does_not_fail_the_jobs_it_was_batched_with():
         good2 = b.submit(_job(3, 200), 3)
         gate.set()
         blocker.result(5)
-        np.testing.assert_array_equal(good1.result(5)["y"], 2 * np.arange(100.0, 103.0) + 1)
-        np.testing.assert_array_equal(good2.result(5)["y"], 2 * np.arange(200.0, 203.0) + 1)
+        np.testing.assert_array_equal(
+            good1.result(5)["y"], 2 * np.arange(100.0, 103.0) + 1
+        )
+        np.testing.assert_array_equal(
+            good2.result(5)["y"], 2 * np.arange(200.0, 203.0) + 1
+        )
         with pytest.raises(FloatingPointError, match="poisoned"):
             bad.result(5)
     finally:

@@ -11,7 +11,9 @@ from reward_server import codegen
 
 def test_stubs_match_a_fresh_generation(tmp_path: pathlib.Path):
     fresh = codegen.generate(tmp_path)
-    assert [p.relative_to(tmp_path).as_posix() for p in fresh] == list(codegen.GENERATED_FILES)
+    assert [p.relative_to(tmp_path).as_posix() for p in fresh] == list(
+        codegen.GENERATED_FILES
+    )
     for rel in codegen.GENERATED_FILES:
         checked_in = (codegen.REPO_ROOT / rel).read_bytes()
         regenerated = (tmp_path / rel).read_bytes()

@@ -34,10 +34,17 @@ def test_round_trip_gains_and_completions():
         truncated=[False, True, False, False],
         group_id=["a", "a", "b", "b"],
     )
-    assert [it.WhichOneof("candidate") for it in req.items] == ["gains", "completion", "gains", "completion"]
+    assert [it.WhichOneof("candidate") for it in req.items] == [
+        "gains",
+        "completion",
+        "gains",
+        "completion",
+    ]
     assert req.items[1].completion.truncated and not req.items[3].completion.truncated
     assert not req.items[1].HasField("prev_iae") and req.items[3].HasField("prev_iae")
-    back = convert.columns_from_score_request(pb.ScoreRequest.FromString(req.SerializeToString()), LIMITS)
+    back = convert.columns_from_score_request(
+        pb.ScoreRequest.FromString(req.SerializeToString()), LIMITS
+    )
     assert list(back["system"]) == cols["system"]
     for name in ("k", "theta", "kp", "ki", "kd"):
         np.testing.assert_array_equal(back[name], cols[name])
@@ -54,7 +61,9 @@ def test_round_trip_gains_and_completions():
 def test_client_side_refuses_unknown_systems_and_ragged_columns():
     cols = _columns()
     with pytest.raises(ValueError, match=r"system\[2\] = 'foo'"):
-        convert.score_request_from_columns(**{**cols, "system": ["fopdt", "sopdt", "foo", "sopdt"]})
+        convert.score_request_from_columns(
+            **{**cols, "system": ["fopdt", "sopdt", "foo", "sopdt"]}
+        )
     with pytest.raises(ValueError, match="column 'kd' has 3 rows, expected 4"):
         convert.score_request_from_columns(**{**cols, "kd": cols["kd"][:3]})
 
@@ -81,24 +90,79 @@ def _set(path, value):
 BAD_REQUESTS = [
     # (request factory, expected text in the message)
     (lambda: pb.ScoreRequest(), "items: request has no items"),
-    (lambda: convert.score_request_from_columns(**{k: (v * 3 if isinstance(v, list) else np.tile(v, 3)) for k, v in _columns().items()}),
-     "items: request has 12 items, more than the limit of 8"),
-    (lambda: _request(**{"1": _set("process.k", math.nan)}), "items[1].process.k: nan must be finite and > 0"),
-    (lambda: _request(**{"0": _set("process.k", -2.0)}), "items[0].process.k: -2.0 must be finite and > 0"),
-    (lambda: _request(**{"0": _set("process.k", 0.0)}), "items[0].process.k: 0.0 must be finite and > 0"),
-    (lambda: _request(**{"2": _set("process.t", 0.0)}), "items[2].process.t: 0.0 must be finite and > 0"),
-    (lambda: _request(**{"0": _set("process.t", math.inf)}), "items[0].process.t: inf must be finite and > 0"),
-    (lambda: _request(**{"1": _set("process.tau1", -1.0)}), "items[1].process.tau1: -1.0 must be finite and > 0"),
-    (lambda: _request(**{"1": _set("process.tau2", 0.0)}), "items[1].process.tau2: 0.0 must be finite and > 0"),
-    (lambda: _request(**{"2": _set("process.theta", -0.5)}), "items[2].process.theta: -0.5 must be finite and >= 0"),
-    (lambda: _request(**{"0": _set("process.theta", math.nan)}), "items[0].process.theta: nan must be finite and >= 0"),
-    (lambda: _request(**{"2": _set("process.theta", 200.5)}), "items[2].process.theta: 200.5 s is beyond the configured maximum dead time 200.0 s"),
-    (lambda: _request(**{"1": _set("process.type", pb.PROCESS_TYPE_UNSPECIFIED)}), "items[1].process.type: PROCESS_TYPE_UNSPECIFIED is not a process type"),
-    (lambda: _request(**{"1": lambda it: it.ClearField("process")}), "items[1].process: missing"),
-    (lambda: _request(**{"2": lambda it: it.ClearField("candidate")}), "items[2].candidate: no candidate: set exactly one of 'completion' or 'gains'"),
-    (lambda: _request(**{"0": _set("current.ki", math.inf)}), "items[0].current.ki: inf must be finite"),
-    (lambda: _request(**{"1": _set("prev_iae", -1.0)}), "items[1].prev_iae: -1.0 must be >= 0"),
-    (lambda: _request(**{"1": _set("prev_iae", math.nan)}), "items[1].prev_iae: nan must be >= 0"),
+    (
+        lambda: convert.score_request_from_columns(
+            **{
+                k: (v * 3 if isinstance(v, list) else np.tile(v, 3))
+                for k, v in _columns().items()
+            }
+        ),
+        "items: request has 12 items, more than the limit of 8",
+    ),
+    (
+        lambda: _request(**{"1": _set("process.k", math.nan)}),
+        "items[1].process.k: nan must be finite and > 0",
+    ),
+    (
+        lambda: _request(**{"0": _set("process.k", -2.0)}),
+        "items[0].process.k: -2.0 must be finite and > 0",
+    ),
+    (
+        lambda: _request(**{"0": _set("process.k", 0.0)}),
+        "items[0].process.k: 0.0 must be finite and > 0",
+    ),
+    (
+        lambda: _request(**{"2": _set("process.t", 0.0)}),
+        "items[2].process.t: 0.0 must be finite and > 0",
+    ),
+    (
+        lambda: _request(**{"0": _set("process.t", math.inf)}),
+        "items[0].process.t: inf must be finite and > 0",
+    ),
+    (
+        lambda: _request(**{"1": _set("process.tau1", -1.0)}),
+        "items[1].process.tau1: -1.0 must be finite and > 0",
+    ),
+    (
+        lambda: _request(**{"1": _set("process.tau2", 0.0)}),
+        "items[1].process.tau2: 0.0 must be finite and > 0",
+    ),
+    (
+        lambda: _request(**{"2": _set("process.theta", -0.5)}),
+        "items[2].process.theta: -0.5 must be finite and >= 0",
+    ),
+    (
+        lambda: _request(**{"0": _set("process.theta", math.nan)}),
+        "items[0].process.theta: nan must be finite and >= 0",
+    ),
+    (
+        lambda: _request(**{"2": _set("process.theta", 200.5)}),
+        "items[2].process.theta: 200.5 s is beyond the configured maximum dead time 200.0 s",
+    ),
+    (
+        lambda: _request(**{"1": _set("process.type", pb.PROCESS_TYPE_UNSPECIFIED)}),
+        "items[1].process.type: PROCESS_TYPE_UNSPECIFIED is not a process type",
+    ),
+    (
+        lambda: _request(**{"1": lambda it: it.ClearField("process")}),
+        "items[1].process: missing",
+    ),
+    (
+        lambda: _request(**{"2": lambda it: it.ClearField("candidate")}),
+        "items[2].candidate: no candidate: set exactly one of 'completion' or 'gains'",
+    ),
+    (
+        lambda: _request(**{"0": _set("current.ki", math.inf)}),
+        "items[0].current.ki: inf must be finite",
+    ),
+    (
+        lambda: _request(**{"1": _set("prev_iae", -1.0)}),
+        "items[1].prev_iae: -1.0 must be >= 0",
+    ),
+    (
+        lambda: _request(**{"1": _set("prev_iae", math.nan)}),
+        "items[1].prev_iae: nan must be >= 0",
+    ),
 ]
 
 
@@ -137,9 +201,21 @@ def _fake_output(n):
 def test_score_response_round_trip_keeps_values_and_dtypes():
     out = _fake_output(3)
     parsed = {f"parsed_{g}": np.array([1.0, np.nan, 2.0]) for g in ("kp", "ki", "kd")}
-    sim = pb.SimSettings(sim_time=400.0, n_samples=4001, setpoint=1.0, y_bound=3.0, dtype="float64", max_theta=200.0)
+    sim = pb.SimSettings(
+        sim_time=400.0,
+        n_samples=4001,
+        setpoint=1.0,
+        y_bound=3.0,
+        dtype="float64",
+        max_theta=200.0,
+    )
     resp = convert.score_response_from_columns(
-        out, parsed, ["g0", "g1", "g2"], reward_version="v-test", sim=sim, criteria=pb.CriteriaSettings()
+        out,
+        parsed,
+        ["g0", "g1", "g2"],
+        reward_version="v-test",
+        sim=sim,
+        criteria=pb.CriteriaSettings(),
     )
     resp = pb.ScoreResponse.FromString(resp.SerializeToString())
     assert [r.status for r in resp.results] == [
@@ -152,16 +228,23 @@ def test_score_response_round_trip_keeps_values_and_dtypes():
     back = convert.result_columns(resp.results)
     assert list(back) == list(convert.METRIC_COLUMNS)
     for name in convert.METRIC_COLUMNS:
-        assert back[name].dtype == np.asarray(out[name]).dtype or name in convert.STR_COLUMNS, name
+        assert (
+            back[name].dtype == np.asarray(out[name]).dtype
+            or name in convert.STR_COLUMNS
+        ), name
         np.testing.assert_array_equal(back[name], out[name], err_msg=name)
-    np.testing.assert_array_equal(convert.parsed_columns(resp)["parsed_ki"], [1.0, np.nan, 2.0])
+    np.testing.assert_array_equal(
+        convert.parsed_columns(resp)["parsed_ki"], [1.0, np.nan, 2.0]
+    )
     settings = convert.settings_dict(resp.sim, resp.criteria)
     assert settings["sim.n_samples"] == 4001 and settings["sim.dtype"] == "float64"
 
 
 def test_output_columns_match_jaxsim():
     jaxsim = pytest.importorskip("jaxsim")
-    assert convert.INPUT_COLUMNS + convert.METRIC_COLUMNS == tuple(jaxsim.OUTPUT_COLUMNS)
+    assert convert.INPUT_COLUMNS + convert.METRIC_COLUMNS == tuple(
+        jaxsim.OUTPUT_COLUMNS
+    )
     assert convert.REWARD_VERSION == jaxsim.REWARD_VERSION
     import importlib
 
@@ -173,10 +256,18 @@ def test_output_columns_match_jaxsim():
 
 def test_echoed_inputs_are_built_like_jaxsim():
     cols = _columns()
-    echoed = convert.echo_inputs(**{**cols, "k": [1, 2, 3, 4], "t": None}, prev_iae=[None, 1.0, "", 2],
-                                 completion=["a", None, "b", None], truncated=[True, None, "false", 0])
+    echoed = convert.echo_inputs(
+        **{**cols, "k": [1, 2, 3, 4], "t": None},
+        prev_iae=[None, 1.0, "", 2],
+        completion=["a", None, "b", None],
+        truncated=[True, None, "false", 0],
+    )
     assert echoed["system"].dtype == object and echoed["k"].dtype == np.int64
     assert np.isnan(echoed["t"]).all()
     np.testing.assert_array_equal(echoed["prev_iae"], [np.nan, 1.0, np.nan, 2.0])
     assert echoed["truncated"].tolist() == [True, False, False, False]
-    assert list(echoed) == list(convert.INPUT_COLUMNS) + ["prev_iae", "completion", "truncated"]
+    assert list(echoed) == list(convert.INPUT_COLUMNS) + [
+        "prev_iae",
+        "completion",
+        "truncated",
+    ]

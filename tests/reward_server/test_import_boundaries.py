@@ -29,7 +29,9 @@ for name in {modules!r}:
     seen[name] = sorted(m for m in sys.modules if m.split('.')[0] in {_HEAVY!r})
 print(json.dumps(seen))
 """
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -42,7 +44,10 @@ def test_detector_sees_jaxsim_on_the_server_side():
     # The check above means something only if importing the server side is detected.
     seen = _imports(["reward_server.client", "reward_server.service"])
     assert seen["reward_server.client"] == []
-    assert "jaxsim" in seen["reward_server.service"] and "jax" in seen["reward_server.service"]
+    assert (
+        "jaxsim" in seen["reward_server.service"]
+        and "jax" in seen["reward_server.service"]
+    )
 
 
 def test_package_init_is_empty():

@@ -29,7 +29,14 @@ from reward_server.server import create_server
 from ._cases import SHORT, assert_same_output, grid, take
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
-REASONS = {"", "parse_error", "invalid_sign", "divergent", "routh_unstable", "nonpositive_phase_margin"}
+REASONS = {
+    "",
+    "parse_error",
+    "invalid_sign",
+    "divergent",
+    "routh_unstable",
+    "nonpositive_phase_margin",
+}
 
 
 def local_evaluate(cols: dict, config) -> dict:
@@ -53,14 +60,22 @@ def test_every_reward_branch_over_the_wire_equals_jaxsim_in_process(client, pool
     assert reasons == REASONS, f"the grid must reach every branch, reached {reasons}"
     safe = local["failure_reason"] == ""
     assert local["success"][safe].any() and not local["success"][safe].all()
-    assert (local["r_fmt"] == 0).any() and (local["r_fmt"] == 1).any()  # truncated and canonical
+    assert (local["r_fmt"] == 0).any() and (
+        local["r_fmt"] == 1
+    ).any()  # truncated and canonical
     wire = client.score(**cols)
     assert_same_output(wire, local, "grid")
 
 
-def test_gains_only_calls_equal_jaxsim_without_optional_columns(client, eval_config, pool):
+def test_gains_only_calls_equal_jaxsim_without_optional_columns(
+    client, eval_config, pool
+):
     cols, _ = pool
-    gains_only = {k: v for k, v in cols.items() if k not in ("completion", "truncated", "prev_iae")}
+    gains_only = {
+        k: v
+        for k, v in cols.items()
+        if k not in ("completion", "truncated", "prev_iae")
+    }
     local = local_evaluate(gains_only, eval_config)
     wire = client.score(**gains_only)
     assert "completion" not in wire and "prev_iae" not in wire
@@ -69,17 +84,26 @@ def test_gains_only_calls_equal_jaxsim_without_optional_columns(client, eval_con
 
 def test_response_carries_statuses_parsed_gains_version_and_settings(client, pool):
     cols, local = pool
-    req = convert.score_request_from_columns(**cols, group_id=[f"g{i // 4}" for i in range(len(cols["k"]))])
+    req = convert.score_request_from_columns(
+        **cols, group_id=[f"g{i // 4}" for i in range(len(cols["k"]))]
+    )
     resp = client.score_request(req)
     assert resp.reward_version == service.REWARD_VERSION
-    assert (resp.sim.sim_time, resp.sim.n_samples, resp.sim.dtype) == (400.0, 4001, "float64")
+    assert (resp.sim.sim_time, resp.sim.n_samples, resp.sim.dtype) == (
+        400.0,
+        4001,
+        "float64",
+    )
     assert resp.sim.max_theta == 200.0 and resp.criteria.overshoot_pct == 15.0
     for i, r in enumerate(resp.results):
         assert r.group_id == f"g{i // 4}"
         reason = local["failure_reason"][i]
         expected = (
-            pb.ITEM_STATUS_UNSAFE if reason
-            else pb.ITEM_STATUS_SUCCESS if local["success"][i] else pb.ITEM_STATUS_SAFE
+            pb.ITEM_STATUS_UNSAFE
+            if reason
+            else pb.ITEM_STATUS_SUCCESS
+            if local["success"][i]
+            else pb.ITEM_STATUS_SAFE
         )
         assert (r.status, r.failure_reason, r.safe) == (expected, reason, not reason)
         if reason:
@@ -112,20 +136,34 @@ def test_paper_default_horizon_equals_jaxsim_in_process():
 def test_simulate_returns_metrics_and_decimated_trajectories(client, eval_config, pool):
     cols, _ = pool
     rows = take(cols, [0, 1, 13, 27, 40])
-    gains = {k: v for k, v in rows.items() if k not in ("completion", "truncated", "prev_iae")}
+    gains = {
+        k: v
+        for k, v in rows.items()
+        if k not in ("completion", "truncated", "prev_iae")
+    }
     local = local_evaluate(gains, eval_config)
     out = client.simulate(**gains, trajectories=True, decimate=10)
     for key in convert.METRIC_COLUMNS:
         if key in out:
             np.testing.assert_allclose(
-                np.asarray(out[key], dtype=float), np.asarray(local[key], dtype=float),
-                rtol=1e-12, atol=1e-12, equal_nan=True, err_msg=key,
+                np.asarray(out[key], dtype=float),
+                np.asarray(local[key], dtype=float),
+                rtol=1e-12,
+                atol=1e-12,
+                equal_nan=True,
+                err_msg=key,
             )
     tr = jaxsim.simulate_trajectories(**gains, config=eval_config.sim, decimate=10)
     np.testing.assert_array_equal(out["time"], np.asarray(tr.time))
     assert out["y"].shape == (5, len(out["time"])) and len(out["time"]) < 4001
     for name in ("y", "u", "e"):
-        np.testing.assert_allclose(out[name], np.asarray(getattr(tr, name)), rtol=1e-12, atol=1e-12, equal_nan=True)
+        np.testing.assert_allclose(
+            out[name],
+            np.asarray(getattr(tr, name)),
+            rtol=1e-12,
+            atol=1e-12,
+            equal_nan=True,
+        )
     no_traj = client.simulate(**gains)
     assert "y" not in no_traj and no_traj["iae"].shape == (5,)
 
@@ -135,7 +173,9 @@ def test_simulate_returns_metrics_and_decimated_trajectories(client, eval_config
 
 def _health(address: str, service_name: str = "") -> str:
     with grpc.insecure_channel(address) as ch:
-        resp = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(service=service_name), timeout=10)
+        resp = health_pb2_grpc.HealthStub(ch).Check(
+            health_pb2.HealthCheckRequest(service=service_name), timeout=10
+        )
     return health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status)
 
 
@@ -157,7 +197,9 @@ def test_health_is_serving_and_reflection_lists_the_service(server):
 def test_health_is_not_serving_until_warmup_returns(short_cfg, monkeypatch):
     gate = threading.Event()
     real_warmup = jaxsim.warmup
-    monkeypatch.setattr(jaxsim, "warmup", lambda config: (gate.wait(60), real_warmup(config)))
+    monkeypatch.setattr(
+        jaxsim, "warmup", lambda config: (gate.wait(60), real_warmup(config))
+    )
     srv, _ = create_server("127.0.0.1:0", short_cfg)
     srv.start()
     try:
@@ -182,7 +224,9 @@ def test_health_is_not_serving_until_warmup_returns(short_cfg, monkeypatch):
 
 def _valid_request(n=3) -> pb.ScoreRequest:
     cols = grid()
-    return convert.score_request_from_columns(**take(cols, np.arange(n) % len(cols["k"])))
+    return convert.score_request_from_columns(
+        **take(cols, np.arange(n) % len(cols["k"]))
+    )
 
 
 def _edited(i, fn) -> pb.ScoreRequest:
@@ -194,19 +238,41 @@ def _edited(i, fn) -> pb.ScoreRequest:
 WIRE_BAD = [
     (lambda: pb.ScoreRequest(), "items: request has no items"),
     (lambda: _valid_request(513), "request has 513 items, more than the limit of 512"),
-    (lambda: _edited(1, lambda it: setattr(it.process, "k", math.nan)), "items[1].process.k: nan must be finite and > 0"),
-    (lambda: _edited(0, lambda it: setattr(it.process, "k", -1.0)), "items[0].process.k: -1.0 must be finite and > 0"),
-    (lambda: _edited(0, lambda it: setattr(it.process, "t", 0.0)), "items[0].process.t: 0.0 must be finite and > 0"),
-    (lambda: _edited(2, lambda it: setattr(it.process, "theta", -1.0)), "items[2].process.theta: -1.0 must be finite and >= 0"),
-    (lambda: _edited(2, lambda it: setattr(it.process, "theta", 250.0)),
-     "items[2].process.theta: 250.0 s is beyond the configured maximum dead time 200.0 s"),
-    (lambda: _edited(1, lambda it: it.ClearField("candidate")), "items[1].candidate: no candidate"),
-    (lambda: _edited(1, lambda it: setattr(it.process, "type", 0)), "items[1].process.type"),
+    (
+        lambda: _edited(1, lambda it: setattr(it.process, "k", math.nan)),
+        "items[1].process.k: nan must be finite and > 0",
+    ),
+    (
+        lambda: _edited(0, lambda it: setattr(it.process, "k", -1.0)),
+        "items[0].process.k: -1.0 must be finite and > 0",
+    ),
+    (
+        lambda: _edited(0, lambda it: setattr(it.process, "t", 0.0)),
+        "items[0].process.t: 0.0 must be finite and > 0",
+    ),
+    (
+        lambda: _edited(2, lambda it: setattr(it.process, "theta", -1.0)),
+        "items[2].process.theta: -1.0 must be finite and >= 0",
+    ),
+    (
+        lambda: _edited(2, lambda it: setattr(it.process, "theta", 250.0)),
+        "items[2].process.theta: 250.0 s is beyond the configured maximum dead time 200.0 s",
+    ),
+    (
+        lambda: _edited(1, lambda it: it.ClearField("candidate")),
+        "items[1].candidate: no candidate",
+    ),
+    (
+        lambda: _edited(1, lambda it: setattr(it.process, "type", 0)),
+        "items[1].process.type",
+    ),
 ]
 
 
 @pytest.mark.parametrize("factory, message", WIRE_BAD)
-def test_malformed_requests_are_invalid_argument_and_the_server_keeps_serving(client, server, factory, message):
+def test_malformed_requests_are_invalid_argument_and_the_server_keeps_serving(
+    client, server, factory, message
+):
     with pytest.raises(grpc.RpcError) as info:
         client.score_request(factory())
     assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
@@ -225,7 +291,9 @@ def test_sopdt_tau_and_missing_process_are_refused(client):
     assert "items[1].process.tau2: -3.0 must be finite and > 0" in info.value.details()
 
 
-def test_a_deadline_shorter_than_the_work_is_deadline_exceeded_and_dropped(client, server):
+def test_a_deadline_shorter_than_the_work_is_deadline_exceeded_and_dropped(
+    client, server
+):
     gate = threading.Event()
     blocker = server.batcher.submit_call(lambda: gate.wait(30))
     server.batcher.take_stats()
@@ -301,10 +369,26 @@ def test_token_is_required_except_for_health(short_cfg):
 def test_tls(short_cfg, tmp_path):
     key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
     subprocess.run(
-        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1",
-         "-keyout", str(key), "-out", str(cert), "-subj", "/CN=localhost",
-         "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"],
-        check=True, capture_output=True,
+        [
+            "openssl",
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-days",
+            "1",
+            "-keyout",
+            str(key),
+            "-out",
+            str(cert),
+            "-subj",
+            "/CN=localhost",
+            "-addext",
+            "subjectAltName=DNS:localhost,IP:127.0.0.1",
+        ],
+        check=True,
+        capture_output=True,
     )
     cfg = ServerConfig(**{**SHORT, "tls_cert": str(cert), "tls_key": str(key)})
     srv, _ = create_server("127.0.0.1:0", cfg)
@@ -312,7 +396,12 @@ def test_tls(short_cfg, tmp_path):
     try:
         assert srv.wait_until_serving(600)
         rows = take(grid(), [0, 30])
-        with RewardClient(srv.address, timeout=30, root_certificates=str(cert), server_name="localhost") as c:
+        with RewardClient(
+            srv.address,
+            timeout=30,
+            root_certificates=str(cert),
+            server_name="localhost",
+        ) as c:
             assert c.score(**rows)["reward"].shape == (2,)
         with RewardClient(srv.address, timeout=5, max_attempts=1) as plain:
             with pytest.raises(grpc.RpcError) as info:
@@ -341,7 +430,9 @@ def test_shutdown_drains_an_in_flight_call(short_cfg, eval_config):
     t = threading.Thread(target=call)
     t.start()
     deadline = time.monotonic() + 10
-    while not any(job.fn is None for job in list(srv.batcher._pending)):  # Score is queued
+    while not any(
+        job.fn is None for job in list(srv.batcher._pending)
+    ):  # Score is queued
         assert time.monotonic() < deadline
         time.sleep(0.01)
     stopped = srv.stop(grace=20)
@@ -378,11 +469,29 @@ def _env() -> dict:
 def test_help_explains_every_flag():
     out = subprocess.run(
         [sys.executable, "-m", "reward_server", "serve", "--help"],
-        capture_output=True, text=True, check=True, env=_env(),
+        capture_output=True,
+        text=True,
+        check=True,
+        env=_env(),
     ).stdout
-    for flag in ("--address", "--max-batch-lanes", "--max-wait-ms", "--max-items", "--max-message-mb",
-                 "--dtype", "--workers", "--tls-cert", "--tls-key", "--token-file", "--sim-time",
-                 "--n-samples", "--max-theta", "--lane-buckets", "--no-batching", "--grace"):
+    for flag in (
+        "--address",
+        "--max-batch-lanes",
+        "--max-wait-ms",
+        "--max-items",
+        "--max-message-mb",
+        "--dtype",
+        "--workers",
+        "--tls-cert",
+        "--tls-key",
+        "--token-file",
+        "--sim-time",
+        "--n-samples",
+        "--max-theta",
+        "--lane-buckets",
+        "--no-batching",
+        "--grace",
+    ):
         assert flag in out
     assert "127.0.0.1:50051" in out
 
@@ -392,21 +501,45 @@ def test_cli_serve_subprocess_scores_and_exits_0_on_sigterm(tmp_path, eval_confi
     log_path = tmp_path / "server.log"
     log = open(log_path, "w")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "reward_server", "serve", "--address", "127.0.0.1:0",
-         "--sim-time", "40", "--n-samples", "401", "--lane-buckets", "16", "--max-theta", "20",
-         "--log-level", "DEBUG"],
-        stdout=subprocess.PIPE, stderr=log, text=True, env=_env(), cwd=tmp_path,
+        [
+            sys.executable,
+            "-m",
+            "reward_server",
+            "serve",
+            "--address",
+            "127.0.0.1:0",
+            "--sim-time",
+            "40",
+            "--n-samples",
+            "401",
+            "--lane-buckets",
+            "16",
+            "--max-theta",
+            "20",
+            "--log-level",
+            "DEBUG",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=log,
+        text=True,
+        env=_env(),
+        cwd=tmp_path,
     )
     try:
         line = proc.stdout.readline()
-        assert line.startswith("listening on 127.0.0.1:"), (line, log_path.read_text()[-3000:])
+        assert line.startswith("listening on 127.0.0.1:"), (
+            line,
+            log_path.read_text()[-3000:],
+        )
         address = line.split()[-1]
         rows = take(grid(), [0, 1, 2, 3])
         with RewardClient(address, timeout=60) as c:
             out = c.score(**rows)
             assert c.server_settings["sim.n_samples"] == 401
         cfg = jaxsim.EvalConfig(
-            sim=jaxsim.config.SimConfig(sim_time=40.0, n_samples=401), lane_buckets=(16,), max_theta=20.0
+            sim=jaxsim.config.SimConfig(sim_time=40.0, n_samples=401),
+            lane_buckets=(16,),
+            max_theta=20.0,
         )
         assert_same_output(out, local_evaluate(rows, cfg), "cli server")
         proc.send_signal(signal.SIGTERM)
@@ -428,7 +561,12 @@ def _write_csv(path, cols, names):
         w.writerow(names)
         for i in range(len(cols["k"])):
             row = [cols[n][i] for n in names]
-            w.writerow(["" if (v is None or (isinstance(v, float) and math.isnan(v))) else v for v in row])
+            w.writerow(
+                [
+                    "" if (v is None or (isinstance(v, float) and math.isnan(v))) else v
+                    for v in row
+                ]
+            )
 
 
 def _read_csv(path):
@@ -441,18 +579,58 @@ def _read_csv(path):
 @pytest.mark.timeout(300)
 def test_cli_score_writes_what_jaxsim_evaluate_writes(server, tmp_path):
     cols = take(grid(), [i for i in range(0, 54, 3) if grid()["completion"][i] != ""])
-    names = ["system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd", "prev_iae", "completion", "truncated"]
+    names = [
+        "system",
+        "k",
+        "t",
+        "tau1",
+        "tau2",
+        "theta",
+        "kp",
+        "ki",
+        "kd",
+        "prev_iae",
+        "completion",
+        "truncated",
+    ]
     path_in = tmp_path / "in.csv"
     _write_csv(path_in, cols, names)
     subprocess.run(
-        [sys.executable, "-m", "reward_server", "score", str(path_in), "-o", str(tmp_path / "wire.csv"),
-         "--address", server.address],
-        check=True, capture_output=True, text=True, env=_env(),
+        [
+            sys.executable,
+            "-m",
+            "reward_server",
+            "score",
+            str(path_in),
+            "-o",
+            str(tmp_path / "wire.csv"),
+            "--address",
+            server.address,
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
+        env=_env(),
     )
     subprocess.run(
-        [sys.executable, "-m", "jaxsim", "evaluate", str(path_in), "-o", str(tmp_path / "local.csv"),
-         "--sim-time", "400", "--n-samples", "4001", "-q"],
-        check=True, capture_output=True, text=True, env=_env(),
+        [
+            sys.executable,
+            "-m",
+            "jaxsim",
+            "evaluate",
+            str(path_in),
+            "-o",
+            str(tmp_path / "local.csv"),
+            "--sim-time",
+            "400",
+            "--n-samples",
+            "4001",
+            "-q",
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
+        env=_env(),
     )
     wire, local = _read_csv(tmp_path / "wire.csv"), _read_csv(tmp_path / "local.csv")
     assert list(wire[0]) == list(local[0])
@@ -462,19 +640,37 @@ def test_cli_score_writes_what_jaxsim_evaluate_writes(server, tmp_path):
             if a[key] == b[key]:
                 continue
             # Numbers may differ in the last bits between two processes' compilations.
-            np.testing.assert_allclose(float(a[key]), float(b[key]), rtol=1e-12, atol=1e-12,
-                                       err_msg=f"row {i} column {key}")
+            np.testing.assert_allclose(
+                float(a[key]),
+                float(b[key]),
+                rtol=1e-12,
+                atol=1e-12,
+                err_msg=f"row {i} column {key}",
+            )
 
 
 def test_cli_score_reports_a_refused_row(server, tmp_path):
     cols = take(grid(), [0, 1])
     cols["theta"] = np.array([1.0, 500.0])
     path_in = tmp_path / "in.csv"
-    _write_csv(path_in, cols, ["system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd"])
+    _write_csv(
+        path_in, cols, ["system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd"]
+    )
     proc = subprocess.run(
-        [sys.executable, "-m", "reward_server", "score", str(path_in), "-o", str(tmp_path / "out.csv"),
-         "--address", server.address],
-        capture_output=True, text=True, env=_env(),
+        [
+            sys.executable,
+            "-m",
+            "reward_server",
+            "score",
+            str(path_in),
+            "-o",
+            str(tmp_path / "out.csv"),
+            "--address",
+            server.address,
+        ],
+        capture_output=True,
+        text=True,
+        env=_env(),
     )
     assert proc.returncode == 1
     assert "INVALID_ARGUMENT: items[1].process.theta: 500.0 s is beyond" in proc.stderr

@@ -34,7 +34,9 @@ def servicer(short_cfg, eval_config):
 
 
 def _call(servicer, method, request, timeout=None):
-    server = grpc_testing.server_from_dictionary({DESC: servicer}, grpc_testing.strict_real_time())
+    server = grpc_testing.server_from_dictionary(
+        {DESC: servicer}, grpc_testing.strict_real_time()
+    )
     rpc = server.invoke_unary_unary(DESC.methods_by_name[method], (), request, timeout)
     response, _, code, details = rpc.termination()
     return response, code, details
@@ -42,10 +44,14 @@ def _call(servicer, method, request, timeout=None):
 
 def test_score_dispatches_to_jaxsim(servicer, eval_config):
     cols = take(grid(), [0, 5, 13, 21, 30, 47])
-    response, code, _ = _call(servicer, "Score", convert.score_request_from_columns(**cols))
+    response, code, _ = _call(
+        servicer, "Score", convert.score_request_from_columns(**cols)
+    )
     assert code == grpc.StatusCode.OK
     local = jaxsim.evaluate(
-        **{k: v for k, v in cols.items() if k != "truncated"}, truncated=cols["truncated"], config=eval_config
+        **{k: v for k, v in cols.items() if k != "truncated"},
+        truncated=cols["truncated"],
+        config=eval_config,
     )
     results = convert.result_columns(response.results)
     wire = {**{k: local[k] for k in local if k not in results}, **results}
@@ -80,7 +86,9 @@ def test_simulator_errors_are_internal_with_the_reason(short_cfg, eval_config):
     try:
         s = service.RewardServicer(short_cfg, batcher, eval_config)
         s.ready.set()
-        _, code, details = _call(s, "Score", convert.score_request_from_columns(**take(grid(), [0])))
+        _, code, details = _call(
+            s, "Score", convert.score_request_from_columns(**take(grid(), [0]))
+        )
         assert code == grpc.StatusCode.INTERNAL
         assert "FloatingPointError: overflow in lane 3" in details
     finally:
@@ -103,13 +111,19 @@ def test_deadline_while_queued_is_deadline_exceeded(servicer):
 def test_oversized_trajectory_request_is_refused(servicer):
     cols = take(grid(), list(range(40)))
     req = pb.SimulateRequest(
-        items=[pb.SimulateItem(process=it.process, gains=it.current)
-               for it in convert.score_request_from_columns(**cols).items],
+        items=[
+            pb.SimulateItem(process=it.process, gains=it.current)
+            for it in convert.score_request_from_columns(**cols).items
+        ],
         trajectories=True,
         decimate=1,
     )
-    small = type(servicer.cfg)(**{**{f: getattr(servicer.cfg, f) for f in servicer.cfg.__dataclass_fields__},
-                                  "max_message_bytes": 1 << 20})
+    small = type(servicer.cfg)(
+        **{
+            **{f: getattr(servicer.cfg, f) for f in servicer.cfg.__dataclass_fields__},
+            "max_message_bytes": 1 << 20,
+        }
+    )
     s = service.RewardServicer(small, servicer.batcher, servicer.config)
     s.ready.set()
     _, code, details = _call(s, "Simulate", req)
