@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import threading
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -147,6 +148,27 @@ def _runner(cfg: _sim.KernelConfig, n_dev: int, record: bool):
     return jax.jit(mapped)
 
 
+_COMPILED: dict = {}
+_COMPILE_LOCK = threading.Lock()
+
+
+def _executable(cfg: _sim.KernelConfig, n_dev: int, record: bool, coeffs: _sim.LaneCoeffs):
+    """The compiled kernel for these static settings and this lane count (cached).
+
+    Compiled ahead of time, so that ``warmup`` can prepare every kernel without
+    running a single simulation.
+    """
+    key = (cfg, n_dev, record, coeffs.k.shape[0], str(coeffs.k.dtype))
+    exe = _COMPILED.get(key)
+    if exe is None:
+        with _COMPILE_LOCK:
+            exe = _COMPILED.get(key)
+            if exe is None:
+                exe = _runner(cfg, n_dev, record).lower(coeffs).compile()
+                _COMPILED[key] = exe
+    return exe
+
+
 def _kernel_configs(lag: np.ndarray, config: EvalConfig):
     """Group lanes into (KernelConfig, lane indices) by chunk class and buffer size."""
     chunk = _sim.chunk_class(lag)
@@ -183,7 +205,7 @@ def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, record: boo
             size = -(-size // n_dev) * n_dev
             coeffs = _sim.lane_coeffs(_padded(plants, idx, size), _padded(gains, idx, size),
                                       config.sim, dtype, cfg.chunk)
-            out = _runner(cfg, n_dev, record)(coeffs)
+            out = _executable(cfg, n_dev, record, coeffs)(coeffs)
             yield idx, jax.tree.map(lambda a: np.asarray(a)[: len(idx)], out)
             if on_block is not None:
                 on_block(len(idx))
@@ -489,19 +511,39 @@ def warmup(config: EvalConfig = EvalConfig()) -> None:
     """Compile every kernel ``evaluate`` can need under ``config`` (server start-up).
 
     With ``config.max_theta`` set the delay buffer is fixed, so afterwards no call
-    with theta <= max_theta compiles again, whatever its batch size and delays.
+    with theta <= max_theta compiles again, whatever its batch size and delays. The
+    simulation kernels are compiled ahead of time without being run; the (cheap)
+    stability and reward kernels are run once per lane bucket on stand-in lanes.
     """
     if config.max_theta is None:
         raise ValueError("warmup needs EvalConfig.max_theta (it fixes the delay buffer)")
     dt = config.sim.dt
     max_lag = int(_sim.delay_lag(np.array([config.max_theta]), config.sim)[0])
     lags = sorted({c for c in _sim.CHUNK_CLASSES if c <= max(max_lag, 1)})
+    n_dev = len(_devices(config))
+    record = config.features or config.stride > 1
+    dtype = config.jnp_dtype
     for count in config.lane_buckets:
+        size = -(-count // n_dev) * n_dev
+        ones = np.ones(size)
         for lag in lags:
-            theta = np.full(count, min(config.max_theta, lag * dt))
-            ones = np.ones(count)
-            evaluate(np.full(count, "sopdt"), ones, ones, ones * 10.0, ones * 5.0, theta,
-                     ones, ones * 0.01, ones, prev_iae=ones * 100.0, config=config)
+            theta = np.full(size, min(config.max_theta, lag * dt))
+            plants = PlantBatch(ones, ones * 10.0, ones * 5.0, theta)
+            gains = Gains(ones, ones * 0.01, ones)
+            (cfg, _), = _kernel_configs(_sim.delay_lag(theta, config.sim), config)
+            _executable(cfg, n_dev, record, _sim.lane_coeffs(plants, gains, config.sim, dtype, cfg.chunk))
+        ones = np.ones(count)
+        plants = PlantBatch(ones, ones * 10.0, ones * 5.0, np.full(count, min(config.max_theta, dt)))
+        stability_checks(plants, Gains(ones, ones * 0.01, ones), config)
+        f = lambda a: jnp.asarray(a, dtype)
+        inputs = _reward.RewardInputs(
+            parsed=jnp.ones(count, bool), r_fmt=f(ones), kp=f(ones), ki=f(ones * 0.01),
+            kd=f(ones), k=f(ones), tc=f(ones * 15.0), theta=f(ones), finite=jnp.ones(count, bool),
+            settled=jnp.ones(count, bool), overshoot_pct=f(ones), sse_pct=f(ones * 0.0),
+            settling_time=f(ones * 10.0), iae=f(ones), prev_iae=f(ones), routh_stable=jnp.ones(count, bool),
+            phase_margin_deg=f(ones * 60.0), kp_ref=f(ones), ki_ref=f(ones), kd_ref=f(ones),
+            sim_time=f(ones * config.sim.sim_time))
+        _bucketed(lambda x: _reward.score(x, config.criteria), inputs, count, config.lane_buckets)
 
 
 class TrajectoryResult(NamedTuple):

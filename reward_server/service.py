@@ -38,6 +38,10 @@ def eval_config(cfg: ServerConfig) -> jaxsim.EvalConfig:
         dtype=cfg.dtype,
         lane_buckets=cfg.lane_buckets,
         max_theta=cfg.max_theta,
+        # The reward needs no peak features; skipping them keeps every call on the
+        # scoring path (no trajectories). attenuation_ratio and oscillation_period
+        # are therefore NaN over the wire; Simulate can return the trajectories.
+        features=False,
     )
 
 

@@ -367,7 +367,9 @@ def _export(trainer: PIDGRPOTrainer, cfg: GRPORunConfig, started: float, stopped
                   "base_model": cfg.model_name_or_path}
     policy["precision"] = {"none": "bf16" if trainer.args.bf16 else "float32", "nf4": "nf4 base + bf16 LoRA"}[
         cfg.quantization]
-    policy["note"] = ("validated with exactly these weights and this precision: load the base in the same "
+    policy["note"] = ("no GRPO checkpoint beat the step-0 SFT model; deploy the SFT model as validated"
+                      if policy["kind"] == "sft" else
+                      "validated with exactly these weights and this precision: load the base in the same "
                       "precision and apply the adapter, do not merge into a different dtype")
     manifest = {
         "stage": "grpo",

@@ -540,6 +540,7 @@ def test_cli_serve_subprocess_scores_and_exits_0_on_sigterm(tmp_path, eval_confi
             sim=jaxsim.config.SimConfig(sim_time=40.0, n_samples=401),
             lane_buckets=(16,),
             max_theta=20.0,
+            features=False,  # as the server evaluates (reward_server.service.eval_config)
         )
         assert_same_output(out, local_evaluate(rows, cfg), "cli server")
         proc.send_signal(signal.SIGTERM)
@@ -625,6 +626,7 @@ def test_cli_score_writes_what_jaxsim_evaluate_writes(server, tmp_path):
             "400",
             "--n-samples",
             "4001",
+            "--no-features",  # the server scores without peak features
             "-q",
         ],
         check=True,
