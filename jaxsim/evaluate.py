@@ -57,7 +57,10 @@ class EvalConfig:
       criteria: acceptance criteria and S1 feature settings.
       dtype: "float64" (default; needs ``jax_enable_x64``) or "float32".
       lane_buckets: lane counts that kernels are compiled for; a batch is padded to
-        the next bucket, larger batches run in blocks of the largest.
+        the next bucket, larger batches run in blocks of the largest. On a CPU the
+        delay buffers of a block should stay cache-resident (16 KB per lane at
+        max_theta = 200 s): blocks of 512 lanes (256 per core) ran about 2.5x faster
+        per lane than blocks of 4096 (benchmark/perf/simulate.py).
       max_theta: largest dead time in s to accept; fixes the delay-buffer length, so
         that ``warmup`` compiles every kernel a server will ever need. None sizes the
         buffer from each batch (rounded up to a power of two).
@@ -73,7 +76,7 @@ class EvalConfig:
     sim: SimConfig = SimConfig()
     criteria: Criteria = Criteria()
     dtype: str = "float64"
-    lane_buckets: tuple[int, ...] = (16, 64, 256, 1024, 4096)
+    lane_buckets: tuple[int, ...] = (16, 64, 256, 512)
     max_theta: float | None = None
     features: bool = True
     sample_interval: float | None = None
@@ -133,9 +136,9 @@ def _devices(config: EvalConfig):
 
 
 @functools.lru_cache(maxsize=None)
-def _runner(cfg: _sim.KernelConfig, n_dev: int, record: bool):
-    """A jitted (optionally device-sharded) kernel for one static configuration."""
-    kernel = _sim.trajectory_kernel if record else _sim.score_kernel
+def _runner(cfg: _sim.KernelConfig, n_dev: int, mode: str):
+    """A jitted (optionally device-sharded) kernel: mode "score", "features" or "trajectory"."""
+    kernel = _sim.KERNELS[mode]
     if n_dev == 1:
         return jax.jit(lambda c: kernel(c, cfg))
     mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:n_dev]), ("lanes",))
@@ -152,19 +155,19 @@ _COMPILED: dict = {}
 _COMPILE_LOCK = threading.Lock()
 
 
-def _executable(cfg: _sim.KernelConfig, n_dev: int, record: bool, coeffs: _sim.LaneCoeffs):
+def _executable(cfg: _sim.KernelConfig, n_dev: int, mode: str, coeffs: _sim.LaneCoeffs):
     """The compiled kernel for these static settings and this lane count (cached).
 
     Compiled ahead of time, so that ``warmup`` can prepare every kernel without
     running a single simulation.
     """
-    key = (cfg, n_dev, record, coeffs.k.shape[0], str(coeffs.k.dtype))
+    key = (cfg, n_dev, mode, coeffs.k.shape[0], str(coeffs.k.dtype))
     exe = _COMPILED.get(key)
     if exe is None:
         with _COMPILE_LOCK:
             exe = _COMPILED.get(key)
             if exe is None:
-                exe = _runner(cfg, n_dev, record).lower(coeffs).compile()
+                exe = _runner(cfg, n_dev, mode).lower(coeffs).compile()
                 _COMPILED[key] = exe
     return exe
 
@@ -190,8 +193,15 @@ def _padded(arrays, idx: np.ndarray, size: int):
     return type(arrays)(*(np.asarray(a)[take] for a in arrays))
 
 
-def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, record: bool, on_block=None):
-    """Run the scoring or trajectory kernel over all lanes; yields (idx, output)."""
+def _mode(config: EvalConfig) -> str:
+    """Which kernel the metrics of ``config`` need."""
+    if config.stride > 1:
+        return "trajectory"
+    return "features" if config.features else "score"
+
+
+def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, mode: str, on_block=None):
+    """Run one kernel (see ``_mode``) over all lanes; yields (idx, output)."""
     lag = _sim.delay_lag(plants.theta, config.sim)
     if config.max_theta is not None and np.any(plants.theta > config.max_theta):
         bad = int(np.flatnonzero(plants.theta > config.max_theta)[0])
@@ -205,7 +215,7 @@ def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, record: boo
             size = -(-size // n_dev) * n_dev
             coeffs = _sim.lane_coeffs(_padded(plants, idx, size), _padded(gains, idx, size),
                                       config.sim, dtype, cfg.chunk)
-            out = _executable(cfg, n_dev, record, coeffs)(coeffs)
+            out = _executable(cfg, n_dev, mode, coeffs)(coeffs)
             yield idx, jax.tree.map(lambda a: np.asarray(a)[: len(idx)], out)
             if on_block is not None:
                 on_block(len(idx))
@@ -240,11 +250,17 @@ def simulate_metrics(plants: PlantBatch, gains: Gains, config: EvalConfig = Eval
     out = _empty_metrics(n)
     if n == 0:
         return out
-    need_traj = config.features or config.stride > 1
-    for idx, res in _run_lanes(plants, gains, config, record=need_traj, on_block=on_block):
-        if need_traj:
+    mode = _mode(config)
+    for idx, res in _run_lanes(plants, gains, config, mode, on_block=on_block):
+        if mode == "trajectory":
             m = _metrics.from_trajectory(res.y, res.u, res.e, res.finite, plants.theta[idx],
                                          config.sim, config.criteria, stride=config.stride)
+        elif mode == "features":
+            scores, y = res
+            m = _metrics.finalize(scores.acc, scores.final, plants.theta[idx], config.sim,
+                                  config.criteria)
+            att, period = _metrics.peak_features(y, config.sim.dt, config.sim, config.criteria)
+            m = m._replace(attenuation_ratio=att, oscillation_period=period)
         else:
             m = _metrics.finalize(res.acc, res.final, plants.theta[idx], config.sim,
                                   config.criteria)
@@ -263,7 +279,7 @@ def simulate_trajectories_arrays(plants: PlantBatch, gains: Gains, config: EvalC
     m = len(range(0, config.sim.n_samples, decimate))
     y, u, e = (np.full((n, m), np.nan) for _ in range(3))
     finite = np.zeros(n, bool)
-    for idx, res in _run_lanes(plants, gains, config, record=True):
+    for idx, res in _run_lanes(plants, gains, config, "trajectory"):
         y[idx], u[idx], e[idx] = (np.asarray(a)[:, ::decimate] for a in (res.y, res.u, res.e))
         finite[idx] = res.finite
     time = np.arange(config.sim.n_samples)[::decimate] * config.sim.dt
@@ -521,7 +537,7 @@ def warmup(config: EvalConfig = EvalConfig()) -> None:
     max_lag = int(_sim.delay_lag(np.array([config.max_theta]), config.sim)[0])
     lags = sorted({c for c in _sim.CHUNK_CLASSES if c <= max(max_lag, 1)})
     n_dev = len(_devices(config))
-    record = config.features or config.stride > 1
+    mode = _mode(config)
     dtype = config.jnp_dtype
     for count in config.lane_buckets:
         size = -(-count // n_dev) * n_dev
@@ -531,7 +547,7 @@ def warmup(config: EvalConfig = EvalConfig()) -> None:
             plants = PlantBatch(ones, ones * 10.0, ones * 5.0, theta)
             gains = Gains(ones, ones * 0.01, ones)
             (cfg, _), = _kernel_configs(_sim.delay_lag(theta, config.sim), config)
-            _executable(cfg, n_dev, record, _sim.lane_coeffs(plants, gains, config.sim, dtype, cfg.chunk))
+            _executable(cfg, n_dev, mode, _sim.lane_coeffs(plants, gains, config.sim, dtype, cfg.chunk))
         ones = np.ones(count)
         plants = PlantBatch(ones, ones * 10.0, ones * 5.0, np.full(count, min(config.max_theta, dt)))
         stability_checks(plants, Gains(ones, ones * 0.01, ones), config)

@@ -323,23 +323,40 @@ class Trajectory(NamedTuple):
     finite: jax.Array  # [lanes], bool
 
 
+def _assemble(first, chunks, tail):
+    """Sample 0, the scan's [n_chunks, chunk, lanes] samples and the tail -> [lanes, N]."""
+    parts = [first[None]]
+    if chunks is not None and chunks.shape[0]:
+        parts.append(chunks.reshape((-1,) + chunks.shape[2:]))
+    if tail is not None:
+        parts.append(tail)
+    return jnp.concatenate(parts, axis=0).T
+
+
 @functools.partial(jax.jit, static_argnames=("cfg",))
 def trajectory_kernel(c: LaneCoeffs, cfg: KernelConfig) -> Trajectory:
     """Trajectory path: y, u, e at every sample (same chunk step as scoring)."""
     dtype = c.k.dtype
     state0, _, _ = _initial(c, cfg, dtype)
     state, _, outs, tail = _scan(c, cfg, dtype, record=True, accumulate=False)
-    first = ChunkSamples(state0.y, state0.e, state0.u)
+    field = lambda name: (getattr(outs, name) if outs is not None else None,
+                          getattr(tail, name) if tail is not None else None)
+    return Trajectory(_assemble(state0.y, *field("y")), _assemble(state0.u, *field("u")),
+                      _assemble(state0.e, *field("e")), state.alive)
 
-    def assemble(i):
-        parts = [first[i][None]]
-        if outs is not None and outs[i].shape[0]:
-            parts.append(outs[i].reshape((-1,) + outs[i].shape[2:]))
-        if tail is not None:
-            parts.append(tail[i])
-        return jnp.concatenate(parts, axis=0).T
 
-    return Trajectory(assemble(0), assemble(2), assemble(1), state.alive)
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def features_kernel(c: LaneCoeffs, cfg: KernelConfig):
+    """Scoring sums plus the output y [lanes, N], for the peak features of S1."""
+    dtype = c.k.dtype
+    state0, _, _ = _initial(c, cfg, dtype)
+    state, acc, outs, tail = _scan(c, cfg, dtype, record=True, accumulate=True)
+    y = _assemble(state0.y, outs.y if outs is not None else None,
+                  tail.y if tail is not None else None)
+    return ScoreOutput(acc, state), y
+
+
+KERNELS = {"score": score_kernel, "features": features_kernel, "trajectory": trajectory_kernel}
 
 
 def chunk_class(lag: np.ndarray) -> np.ndarray:

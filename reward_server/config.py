@@ -66,7 +66,7 @@ class ServerConfig:
         "largest dead time a request may carry, s; fixes the compiled delay-buffer size",
     )
     lane_buckets: tuple[int, ...] = _opt(
-        (16, 64, 256, 1024, 4096),
+        (16, 64, 256, 512),
         "compiled batch sizes; every call is padded up to one of them (all are compiled "
         "at start-up, before health turns SERVING)",
     )
