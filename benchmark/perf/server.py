@@ -81,7 +81,7 @@ def _args(argv=None) -> argparse.Namespace:
     )
     p.add_argument(
         "--lane-buckets",
-        default="16,80,256,1024,4096",
+        default="16,80,256,512",
         help="compiled batch sizes of the servers and the in-process baseline (80 = one "
         "GRPO step of 5 x 16)",
     )
@@ -224,8 +224,10 @@ def main(argv=None) -> int:
         n_samples=args.n_samples,
         dtype=args.dtype,
         lane_buckets=buckets,
-        max_items=max(buckets),
-        max_batch_lanes=max(buckets),
+        # jaxsim runs a call in blocks of the largest bucket, so a call (and a
+        # coalesced batch) may be larger than any bucket.
+        max_items=max(max(buckets), args.sweep_items),
+        max_batch_lanes=max(max(buckets), args.sweep_items),
         max_wait_ms=args.max_wait_ms,
         summary_interval_s=3600.0,
     )
