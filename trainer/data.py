@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import json
 import os
 import time
@@ -188,7 +189,8 @@ def sft_records(cases: list, config, seed: int, feedback_fraction: float = 0.5, 
                                                    proc["tau2"], proc["theta"], style=STYLE, round_sig=6))), axis=1)
     everything = np.arange(n)
     out0 = out_init if out_init is not None else evaluate(proc, everything, *g0.T, config)
-    outt = out_target if out_target is not None else evaluate(proc, everything, *gt.T, config)
+    outt = (out_target if out_target is not None
+            else evaluate(proc, everything, *gt.T, dataclasses.replace(config, features=False)))
     stats = collections.Counter()
     keep = outt["success"].astype(bool) & ~out0["success"].astype(bool)
     stats["dropped_target_fails"] = int((~outt["success"].astype(bool)).sum())

@@ -6,6 +6,7 @@ Part of ``python -m trainer data`` (it simulates through jaxsim, imported lazily
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -150,7 +151,9 @@ def sample_cases(system: str, n: int, seed: int, exclude: list, min_distance: fl
                 init[r, ("kp", "ki", "kd").index(g)] = imc[r, ("kp", "ki", "kd").index(g)] * f
         init = round6(init)
         rows = np.arange(len(idx))
-        o_imc = evaluate(proc, rows, *imc.T, config, desc=f"{kind} {system} IMC")
+        # The target's own response is never shown in a prompt: no peak features needed.
+        o_imc = evaluate(proc, rows, *imc.T, dataclasses.replace(config, features=False),
+                         desc=f"{kind} {system} IMC")
         o_init = evaluate(proc, rows, *init.T, config, desc=f"{kind} {system} initial")
         good = (o_init["finite"].astype(bool) & ~o_init["success"].astype(bool)
                 & (o_init["iae"] >= 1.5 * o_imc["iae"]) & o_imc["finite"].astype(bool))
