@@ -1,4 +1,4 @@
-"""The simulation kernel: batched Euler simulation of the PID loop of S2, as one ``lax.scan`` over time.
+"""The simulation kernel: the PID loop of S2 for a batch of lanes, one ``lax.scan`` over time.
 
 The loop (S2, eq. S5-S8), for n = 1..N-1 with dt = sim_time / (N-1)::
 
@@ -12,7 +12,7 @@ The loop (S2, eq. S5-S8), for n = 1..N-1 with dt = sim_time / (N-1)::
 with e[0] = r, u[0] = Kp r. A lane is invalid from the first n at which y or u is
 non-finite or |y| exceeds the bound; its samples are then frozen at step n-1.
 
-Design (why it is fast). Write L = ceil(θ/dt) and f = L - θ/dt; for every n the
+Design. Write L = ceil(θ/dt) and f = L - θ/dt; for every n the
 delayed input is u_d[n] = (1-f) u[n-1-L] + f u[n-L] (zero while n-1 < L). So the
 delay is a constant integer lag plus a constant interpolation weight per lane. The
 scan advances ``chunk`` steps per iteration, with chunk <= max(L, 1): every delayed
@@ -20,11 +20,19 @@ sample a chunk needs was written by an earlier chunk, so one gather reads them a
 and one contiguous slice writes the chunk's controls back into a ring buffer (the
 scan state; ``buffer_len`` > L, a multiple of ``chunk``). Inside the chunk the
 steps are unrolled straight-line elementwise code with precomputed coefficients
-(dt/τ, Kd/dt), which XLA fuses. Lanes are partitioned by chunk class and delay
-bucket by the caller (see ``evaluate``), so a new delay rarely means a new compile.
+(dt/τ, Kd/dt), which XLA fuses; validity is decided once per chunk. Lanes are
+partitioned by chunk class and delay bucket by the caller (see ``evaluate``), so a
+new delay rarely means a new compile.
 
-The same ``step`` function serves both paths: ``score`` accumulates the S1
-quantities inside the scan (no [lanes, N] array), ``trajectory`` stacks y, u, e.
+The same chunk step serves every path: ``score_kernel`` accumulates the S1
+quantities inside the scan (no [lanes, N] array), ``features_kernel`` also keeps y
+(for the peak features), ``trajectory_kernel`` stacks y, u and e.
+
+What costs time on a CPU (measured, benchmark/perf/simulate.py): not the arithmetic
+but the per-lane gather of the delayed window and the block write, i.e. memory
+traffic through the ring buffer, plus a fixed cost per scan iteration; chunks of 8
+and blocks of a few hundred lanes per core (buffers cache-resident) are the best
+trade-off found. A time-major buffer beat a lane-major mirrored one by ~15 %.
 """
 
 from __future__ import annotations
@@ -247,19 +255,17 @@ def _initial(c: LaneCoeffs, cfg: KernelConfig, dtype):
                        zero, jnp.full(lanes, -1, jnp.int32))
     acc = _accumulate(acc, ChunkSamples(zero[None], r[None], u0[None]),
                       jnp.zeros((1, 1), jnp.int32), c, cfg)
-    # Ring buffer, lane-major and mirrored: u[i] lives in slots (i - 1) mod B and
-    # B + (i - 1) mod B, so that every chunk (which starts at n0 = 1 + m*chunk) writes
-    # one aligned block twice and every delayed window is one contiguous slice.
-    b = cfg.buffer_len
-    buf = jnp.zeros(lanes + (2 * b,), dtype).at[..., b - 1].set(u0).at[..., 2 * b - 1].set(u0)
+    # Ring buffer, time-major: u[i] lives in row (i - 1) mod B, so that every chunk
+    # (which starts at n0 = 1 + m*chunk) writes its controls as one aligned block of
+    # whole rows, exactly as they come out of the chunk step.
+    buf = jnp.zeros((cfg.buffer_len,) + lanes, dtype).at[cfg.buffer_len - 1].set(u0)
     return state, acc, buf
 
 
 def _read_delayed(buf, n0, c: LaneCoeffs, width: int, buffer_len: int):
-    """u[n0-1-L+j] for j = 0..width-1, per lane, as [width, lanes] (one contiguous slice each)."""
-    start = jnp.mod(n0 - 2 - c.lag, buffer_len)
-    window = jax.vmap(lambda row, s: jax.lax.dynamic_slice_in_dim(row, s, width))(buf, start)
-    return window.T
+    """u[n0-1-L+j] for j = 0..width-1, per lane: [width, lanes] in one gather."""
+    rows = (n0 - 2 - c.lag)[None, :] + jnp.arange(width, dtype=jnp.int32)[:, None]
+    return jnp.take_along_axis(buf, jnp.mod(rows, buffer_len), axis=0)
 
 
 def _advance(c, state, acc, buf, block, n0, length: int, cfg: KernelConfig):
@@ -277,9 +283,7 @@ def _advance(c, state, acc, buf, block, n0, length: int, cfg: KernelConfig):
     if acc is not None:
         acc = _accumulate(acc, samples, n, c, cfg)
     slot = jnp.mod(n0 - 1, cfg.buffer_len)
-    written = samples.u.T
-    buf = jax.lax.dynamic_update_slice_in_dim(buf, written, slot, axis=1)
-    buf = jax.lax.dynamic_update_slice_in_dim(buf, written, slot + cfg.buffer_len, axis=1)
+    buf = jax.lax.dynamic_update_slice_in_dim(buf, samples.u, slot, axis=0)
     next_block = _read_delayed(buf, n0 + length, c, cfg.chunk + 1, cfg.buffer_len)
     return state, acc, buf, next_block, samples
 
