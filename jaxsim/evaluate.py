@@ -210,6 +210,9 @@ def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, mode: str, 
     n_dev = len(_devices(config))
     dtype = config.jnp_dtype
     for cfg, group in _kernel_configs(lag, config):
+        # Lanes sorted by delay: neighbouring lanes then read nearby rows of the
+        # time-major ring buffer, so one cache line serves several of them.
+        group = group[np.argsort(lag[group], kind="stable")]
         for idx in _blocks(group, config.lane_buckets):
             size = _bucket(len(idx), config.lane_buckets)
             size = -(-size // n_dev) * n_dev
