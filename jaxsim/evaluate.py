@@ -142,12 +142,9 @@ def _runner(cfg: _sim.KernelConfig, n_dev: int, mode: str):
     if n_dev == 1:
         return jax.jit(lambda c: kernel(c, cfg))
     mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:n_dev]), ("lanes",))
-    P = jax.sharding.PartitionSpec
-    # Per-lane vectors split on their only axis; [chunk, lanes] tables on the last.
-    in_specs = _sim.LaneCoeffs(*(P(None, "lanes") if name in _sim.TABLE_FIELDS else P("lanes")
-                                 for name in _sim.LaneCoeffs._fields))
-    mapped = jax.shard_map(lambda c: kernel(c, cfg), mesh=mesh, in_specs=(in_specs,),
-                           out_specs=P("lanes"), check_vma=False)
+    spec = jax.sharding.PartitionSpec("lanes")  # every LaneCoeffs field is [lanes]
+    mapped = jax.shard_map(lambda c: kernel(c, cfg), mesh=mesh, in_specs=spec,
+                           out_specs=spec, check_vma=False)
     return jax.jit(mapped)
 
 
@@ -217,7 +214,7 @@ def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, mode: str, 
             size = _bucket(len(idx), config.lane_buckets)
             size = -(-size // n_dev) * n_dev
             coeffs = _sim.lane_coeffs(_padded(plants, idx, size), _padded(gains, idx, size),
-                                      config.sim, dtype, cfg.chunk)
+                                      config.sim, dtype)
             out = _executable(cfg, n_dev, mode, coeffs)(coeffs)
             yield idx, jax.tree.map(lambda a: np.asarray(a)[: len(idx)], out)
             if on_block is not None:
@@ -550,7 +547,7 @@ def warmup(config: EvalConfig = EvalConfig()) -> None:
             plants = PlantBatch(ones, ones * 10.0, ones * 5.0, theta)
             gains = Gains(ones, ones * 0.01, ones)
             (cfg, _), = _kernel_configs(_sim.delay_lag(theta, config.sim), config)
-            _executable(cfg, n_dev, mode, _sim.lane_coeffs(plants, gains, config.sim, dtype, cfg.chunk))
+            _executable(cfg, n_dev, mode, _sim.lane_coeffs(plants, gains, config.sim, dtype))
         ones = np.ones(count)
         plants = PlantBatch(ones, ones * 10.0, ones * 5.0, np.full(count, min(config.max_theta, dt)))
         stability_checks(plants, Gains(ones, ones * 0.01, ones), config)

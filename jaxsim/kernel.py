@@ -82,9 +82,6 @@ class LaneCoeffs(NamedTuple):
     k_theta: jax.Array  # [lanes], int32: first sample index k with k dt >= θ
 
 
-TABLE_FIELDS: tuple[str, ...] = ()  # LaneCoeffs fields shaped [chunk, lanes] (none)
-
-
 class LoopState(NamedTuple):
     """Plant and controller state after the last sample (y, e, u frozen once invalid)."""
 
@@ -141,11 +138,8 @@ def step(c: LaneCoeffs, x1, y, integral, y_prev, ud, sim: SimConfig):
     return x1, y_new, integral, u
 
 
-def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype, chunk: int | None = None) -> LaneCoeffs:
-    """Host-side precomputation in float64 (reciprocals, lag, weights), then cast.
-
-    ``chunk`` is accepted for interface stability; the coefficients do not depend on it.
-    """
+def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype) -> LaneCoeffs:
+    """Host-side precomputation in float64 (reciprocals, lag, weights), then cast."""
     dt = sim.dt
     theta = np.asarray(plants.theta, np.float64)
     delay = theta / dt
