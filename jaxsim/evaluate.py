@@ -309,7 +309,8 @@ def stability_checks(plants: PlantBatch, gains: Gains, config: EvalConfig = Eval
     dtype = config.jnp_dtype
     for idx in _blocks(np.arange(n), config.lane_buckets):
         size = _bucket(len(idx), config.lane_buckets)
-        args = [jnp.asarray(a, dtype) for a in (*_padded(plants, idx, size), *_padded(gains, idx, size))]
+        args = [np.asarray(a, np.float64).astype(dtype)
+                for a in (*_padded(plants, idx, size), *_padded(gains, idx, size))]
         r, marg = fn(*args)
         routh[idx] = np.asarray(r)[: len(idx)]
         for name in marg._fields:
@@ -432,13 +433,13 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
             r_arr[good_rows] = v
     tc = plants.tau1 + plants.tau2
     dtype = config.jnp_dtype
-    f = lambda a: jnp.asarray(np.asarray(a, np.float64), dtype)
+    f = lambda a: np.asarray(a, np.float64).astype(dtype)
     inputs = _reward.RewardInputs(
-        parsed=jnp.asarray(parsed), r_fmt=f(r_fmt), kp=f(cand.kp), ki=f(cand.ki), kd=f(cand.kd),
-        k=f(plants.k), tc=f(tc), theta=f(plants.theta), finite=jnp.asarray(m.finite),
-        settled=jnp.asarray(m.settled), overshoot_pct=f(m.overshoot_pct), sse_pct=f(m.sse_pct),
+        parsed=np.asarray(parsed), r_fmt=f(r_fmt), kp=f(cand.kp), ki=f(cand.ki), kd=f(cand.kd),
+        k=f(plants.k), tc=f(tc), theta=f(plants.theta), finite=np.asarray(m.finite),
+        settled=np.asarray(m.settled), overshoot_pct=f(m.overshoot_pct), sse_pct=f(m.sse_pct),
         settling_time=f(m.settling_time), iae=f(m.iae), prev_iae=f(prev),
-        routh_stable=jnp.asarray(routh), phase_margin_deg=f(marg.phase_margin_deg),
+        routh_stable=np.asarray(routh), phase_margin_deg=f(marg.phase_margin_deg),
         kp_ref=f(refs[0]), ki_ref=f(refs[1]), kd_ref=f(refs[2]),
         sim_time=f(np.full(n, config.sim.sim_time)))
     rb = _bucketed(lambda x: _reward.score(x, config.criteria), inputs, n, config.lane_buckets)
@@ -497,12 +498,15 @@ def _numbers(name: str, values, n: int, errors: list[RowError]) -> np.ndarray:
 
 def _bucketed(fn, tree, n: int, buckets: Sequence[int]):
     """Apply a jitted ``fn`` to a pytree of [n] arrays in lane-bucket-sized blocks."""
+    # Pad and slice on the host: indexing device arrays would dispatch one gather
+    # per leaf and block (several ms per call for a 16-lane request).
     leaves, treedef = jax.tree.flatten(tree)
+    leaves = [np.asarray(leaf) for leaf in leaves]
     outs = []
     for idx in _blocks(np.arange(n), buckets):
         size = _bucket(len(idx), buckets)
         take = np.concatenate([idx, np.full(size - len(idx), idx[0])])
-        res = fn(jax.tree.unflatten(treedef, [jnp.asarray(l)[take] for l in leaves]))
+        res = fn(jax.tree.unflatten(treedef, [leaf[take] for leaf in leaves]))
         outs.append(jax.tree.map(lambda a: np.asarray(a)[: len(idx)], res))
     if not outs:
         res = fn(tree)

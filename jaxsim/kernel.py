@@ -139,7 +139,7 @@ def step(c: LaneCoeffs, x1, y, integral, y_prev, ud, sim: SimConfig):
 
 
 def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype) -> LaneCoeffs:
-    """Host-side precomputation in float64 (reciprocals, lag, weights), then cast."""
+    """Host-side precomputation in float64 (reciprocals, lag, weights), then cast (NumPy)."""
     dt = sim.dt
     theta = np.asarray(plants.theta, np.float64)
     delay = theta / dt
@@ -155,10 +155,12 @@ def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype) -> Lane
     k_theta = np.where(np.isfinite(lag), lag, 0.0)
     k_theta = np.where((k_theta - 1) * dt >= theta, k_theta - 1, k_theta)
     k_theta = np.where(k_theta * dt >= theta, k_theta, k_theta + 1)
-    f = lambda a: jnp.asarray(np.asarray(a, np.float64), dtype)
-    i32 = lambda a: jnp.asarray(np.where(np.isfinite(a), a, 0), jnp.int32)
+    # NumPy out: a (sharded) executable then copies each device's shard straight
+    # from the host, instead of resharding arrays committed to the first device.
+    f = lambda a: np.asarray(a, np.float64).astype(np.dtype(dtype))
+    i32 = lambda a: np.where(np.isfinite(a), a, 0).astype(np.int32)
     return LaneCoeffs(
-        k=f(plants.k), a1=f(a1), a2=f(a2), sopdt=jnp.asarray(sopdt),
+        k=f(plants.k), a1=f(a1), a2=f(a2), sopdt=np.asarray(sopdt),
         w0=f(1.0 - frac), w1=f(frac), lag=i32(lag),
         kp=f(gains.kp), ki=f(gains.ki), kd_dt=f(kd_dt), k_theta=i32(k_theta),
     )
