@@ -25,6 +25,9 @@ them and unresolved deficiencies come back as feedback, for up to --rounds round
 
 def _enable_x64() -> None:
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    from jaxsim.host import use_host_devices
+
+    use_host_devices()  # batches shard over every core
     import jax
 
     jax.config.update("jax_enable_x64", True)

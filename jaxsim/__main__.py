@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-import os
 import sys
 import time
 
@@ -56,10 +55,8 @@ scored normally.
 
 
 def _configure_jax(devices: int | None) -> None:
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        n = devices or os.cpu_count() or 1
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+    from .host import use_host_devices
+    use_host_devices(devices)
 
 
 def _format(value) -> str:

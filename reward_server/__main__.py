@@ -136,6 +136,13 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         choices=("DEBUG", "INFO", "WARNING", "ERROR"),
         help="DEBUG logs one line per call",
     )
+    p.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        help="XLA host devices to shard each batch over (default: one per CPU core; "
+        "an explicit --xla_force_host_platform_device_count in XLA_FLAGS wins)",
+    )
 
 
 def _add_score(sub: argparse._SubParsersAction) -> None:
@@ -244,8 +251,15 @@ def _serve(args: argparse.Namespace) -> int:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
     logging.getLogger("reward_server").setLevel(args.log_level)
-    # Process-level JAX settings, before jaxsim is first imported.
+    # Process-level JAX settings, before the first JAX computation.
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    from jaxsim.host import use_host_devices
+
+    try:
+        use_host_devices(args.devices)
+    except ValueError as exc:
+        print(f"error: --devices: {exc}", file=sys.stderr)
+        return 2
     import jax
 
     jax.config.update("jax_enable_x64", cfg.dtype == "float64")

@@ -92,8 +92,10 @@ def _args(argv=None) -> argparse.Namespace:
 
 
 def _cases(n: int, rng: np.random.Generator, completions: bool, group: int = 1):
-    """Random FOPDT/SOPDT plants with gains scattered around IMC; ``group`` candidates
-    share each plant (GRPO: 4 completions per prompt)."""
+    """Random FOPDT/SOPDT plants over the ranges the GRPO trainer draws from (S3.1:
+    FOPDT K 0.2-0.9, T 100-600 s; SOPDT K 0.1-3, slow lag 10-100 s, fast/slow 0.1-1;
+    theta 1-200 s), gains scattered around IMC; ``group`` candidates share each plant
+    (GRPO: 4 completions per prompt)."""
     import jaxsim
 
     m = -(-n // group)
@@ -102,11 +104,12 @@ def _cases(n: int, rng: np.random.Generator, completions: bool, group: int = 1):
         return np.repeat(values, group)[:n]
 
     sopdt = per_plant(rng.random(m) < 0.5)
-    k = per_plant(rng.uniform(0.5, 5.0, m))
-    t = np.where(sopdt, np.nan, per_plant(rng.uniform(5.0, 100.0, m)))
-    tau1 = np.where(sopdt, per_plant(rng.uniform(5.0, 80.0, m)), np.nan)
-    tau2 = np.where(sopdt, per_plant(rng.uniform(1.0, 20.0, m)), np.nan)
-    theta = per_plant(rng.uniform(0.5, 30.0, m))
+    k = np.where(sopdt, per_plant(rng.uniform(0.1, 3.0, m)), per_plant(rng.uniform(0.2, 0.9, m)))
+    t = np.where(sopdt, np.nan, per_plant(rng.uniform(100.0, 600.0, m)))
+    slow = per_plant(rng.uniform(10.0, 100.0, m))
+    tau1 = np.where(sopdt, slow * per_plant(rng.uniform(0.1, 1.0, m)), np.nan)
+    tau2 = np.where(sopdt, slow, np.nan)
+    theta = per_plant(rng.uniform(1.0, 200.0, m))
     system = np.where(sopdt, "sopdt", "fopdt").astype(object)
     kp, ki, kd = jaxsim.imc_gains(system, k, t, tau1, tau2, theta, style="balanced")
     scale = np.exp(rng.normal(0.0, 0.6, (3, n)))
@@ -207,6 +210,9 @@ def _sweep(call, cols: dict, calls: int) -> dict:
 def main(argv=None) -> int:
     args = _args(argv)
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    from jaxsim.host import use_host_devices
+
+    n_dev = use_host_devices()  # as `python -m reward_server serve` does
     import jax
 
     jax.config.update("jax_enable_x64", args.dtype == "float64")
@@ -236,7 +242,8 @@ def main(argv=None) -> int:
     config = eval_config(cfg_on)
 
     print(
-        f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), cores: {os.cpu_count()}, "
+        f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}, {n_dev} host devices), "
+        f"cores: {os.cpu_count()}, "
         f"dtype: {args.dtype}, horizon: {args.sim_time:g} s / {args.n_samples} samples"
     )
     print(

@@ -16,7 +16,10 @@ Workloads (rows of the table):
   peak features; large memory, so only up to ``--traj-max-lanes``);
 * ``reward``: the full ``jaxsim.evaluate`` with ``features=False``: simulation,
   metrics, Routh test, exact-delay phase margin and the gated reward;
-* ``scan``: the per-step ``lax.scan`` baseline; ``numba``: the numba baseline.
+* ``scan``: the per-step ``lax.scan`` baseline; ``numba``: the numba baseline;
+* ``delay``: the scoring kernel's delay line alone (its window gather and block
+  write, same blocks and sharding, no plant, PID or metrics): an upper bound for
+  any kernel of this design on the machine.
 
 Processes: FOPDT K in [0.2, 0.9], T in [100, 600] s; SOPDT K in [0.1, 3], slow lag
 in [10, 100] s, fast/slow ratio in [0.1, 1]; theta in [1, 200] s; gains are the
@@ -225,7 +228,70 @@ def workload_fn(name: str, cases: Cases, args, dtype: str):
     if name == "scan":
         run = scan_baseline(args.sim_time, args.n_samples, dtype)
         return lambda: run(cases)
+    if name == "delay":
+        run = delay_line_floor(_eval_config(args, dtype, features=False))
+        return lambda: run(cases)
     raise ValueError(f"unknown workload {name!r}")
+
+
+def delay_line_floor(config):
+    """The scoring kernel's delay line alone -> one checksum per lane.
+
+    Same blocks, sharding, chunk (8), ring buffer and the very read/write functions
+    of ``jaxsim.kernel`` (one gather of the chunk's delayed window, one block write
+    of its controls), but no plant, controller or metrics: the "control" is just the
+    mean of the window. Its throughput bounds what any kernel of this design can
+    reach on this machine, whatever the arithmetic costs.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    import jaxsim  # noqa: F401  (loads the jaxsim.evaluate module)
+    from jaxsim import kernel as K
+
+    ev = sys.modules["jaxsim.evaluate"]  # the module: the package exports a function of that name
+    chunk = K.CHUNK_CLASSES[-1]
+    max_lag = int(K.delay_lag(np.array([config.max_theta]), config.sim)[0])
+    cfg = K.KernelConfig(config.sim, config.criteria, chunk=chunk,
+                         buffer_len=K.buffer_length(max_lag, chunk))
+    n_chunks = (config.sim.n_samples - 1) // chunk
+
+    def line(c):
+        buf = jnp.zeros((cfg.buffer_len,) + c.k.shape, c.k.dtype).at[-1].set(c.kp)
+        block = K._read_delayed(buf, jnp.int32(1), c, chunk + 1, cfg.buffer_len)
+
+        def body(carry, m):
+            buf, block = carry
+            n0 = 1 + m * chunk
+            u = 0.5 * (block[:-1] + block[1:]) * c.w0
+            buf = jax.lax.dynamic_update_slice_in_dim(buf, u, jnp.mod(n0 - 1, cfg.buffer_len), 0)
+            return (buf, K._read_delayed(buf, n0 + chunk, c, chunk + 1, cfg.buffer_len)), None
+
+        (buf, block), _ = jax.lax.scan(body, (buf, block), jnp.arange(n_chunks, dtype=jnp.int32))
+        return block.sum(axis=0)
+
+    n_dev = len(ev._devices(config))
+    if n_dev > 1:
+        mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:n_dev]), ("lanes",))
+        spec = jax.sharding.PartitionSpec("lanes")
+        fn = jax.jit(jax.shard_map(line, mesh=mesh, in_specs=spec, out_specs=spec,
+                                   check_vma=False))
+    else:
+        fn = jax.jit(line)
+
+    def run(cases: Cases) -> np.ndarray:
+        plants, gains = cases.batches()
+        lag = K.delay_lag(plants.theta, config.sim)
+        order = np.argsort(lag, kind="stable")  # as evaluate sorts lanes by delay
+        out = []
+        for idx in ev._blocks(order, config.lane_buckets):
+            size = -(-ev._bucket(len(idx), config.lane_buckets) // n_dev) * n_dev
+            c = K.lane_coeffs(ev._padded(plants, idx, size), ev._padded(gains, idx, size),
+                              config.sim, config.jnp_dtype)
+            out.append(np.asarray(fn(c))[: len(idx)])
+        return np.concatenate(out)
+
+    return run
 
 
 def scan_baseline(sim_time: float, n_samples: int, dtype: str):
@@ -523,6 +589,18 @@ def render(env: dict, args, rows: list[Row], numba_rows: dict, numba_info: dict,
                f"{args.numba_procs} processes at the same lane count and process class "
                "(~: numba extrapolated from its per-trajectory time).")
     out.append("")
+    delay = {r.lanes: r for r in rows if r.workload == "delay"}
+    score = {r.lanes: r for r in rows if r.workload == "score" and r.dtype == "float64"
+             and r.system == SYSTEMS[0]}
+    nb = numba_rows.get((SYSTEMS[0], 4096))
+    if 4096 in delay and nb is not None:
+        d = delay[4096].per_s
+        out.append(f"Delay-line floor, 4096 lanes: the kernel's window gather and block write "
+                   f"alone run {d:,.0f} traj/s ({d / nb['per_s']:.2f}x numba)"
+                   + (f"; the full scoring path reaches {score[4096].per_s / d:.0%} of it"
+                      if 4096 in score else "")
+                   + f". A 5x-numba scoring path would need {5 * nb['per_s']:,.0f} traj/s.")
+        out.append("")
     comp = [r for r in rows if r.note == "first-of-bucket"]
     if comp:
         out.append("## Compile time per bucket (first call - steady min)")
@@ -634,6 +712,9 @@ def main(argv=None) -> int:
         for n in lanes_small:
             if n <= args.scan_max_lanes:
                 plan.append(("scan", system, "float64", n))
+    for n in lanes_small:  # the delay line does not depend on the process class
+        if n >= 16:
+            plan.append(("delay", SYSTEMS[0], "float64", n))
 
     # numba baseline first (its pool is spawned before jax starts any heavy threads).
     numba_rows: dict = {}
@@ -749,7 +830,7 @@ def main(argv=None) -> int:
     bar.update()
     bar.close()
 
-    order = {"score": 0, "reward": 1, "traj": 2, "scan": 3, "numba": 4}
+    order = {"score": 0, "reward": 1, "traj": 2, "scan": 3, "delay": 4, "numba": 5}
     rows.sort(key=lambda r: (order[r.workload], r.dtype != "float64", r.system, r.lanes))
     load1 = tuple(round(x, 2) for x in os.getloadavg())
     text = render(env, args, rows, numba_rows, numba_info, latency, checks, (load0, load1),
