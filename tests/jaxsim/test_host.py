@@ -1,0 +1,59 @@
+"""jaxsim.host: one XLA host device per core, set before JAX initialises."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from jaxsim.host import cpu_cores, use_host_devices
+
+_PROBE = """
+import json, os, sys, warnings
+from jaxsim.host import use_host_devices
+n = use_host_devices({devices})
+import jax
+devices = len(jax.local_devices())  # initialises the backends
+flags = os.environ.pop("XLA_FLAGS")
+with warnings.catch_warnings(record=True) as late:
+    warnings.simplefilter("always")
+    use_host_devices(7)  # too late now: ignored, with a warning
+print(json.dumps({{"returned": n, "devices": devices, "flags": flags,
+                  "late": [str(w.message) for w in late], "after": os.environ.get("XLA_FLAGS")}}))
+"""
+
+
+def _probe(devices, flags=None) -> dict:
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    if flags is not None:
+        env["XLA_FLAGS"] = flags
+    env["JAX_PLATFORMS"] = "cpu"
+    out = subprocess.run([sys.executable, "-c", _PROBE.format(devices=devices)], env=env,
+                         capture_output=True, text=True, timeout=120, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_requested_count_reaches_xla():
+    res = _probe(3)
+    assert res["returned"] == 3 and res["devices"] == 3
+    assert "--xla_force_host_platform_device_count=3" in res["flags"]
+    # A second call after JAX started cannot change anything and says so.
+    assert len(res["late"]) == 1 and "ignored" in res["late"][0] and res["after"] is None
+
+
+def test_default_is_one_device_per_core():
+    res = _probe(None)
+    assert res["devices"] == res["returned"] == cpu_cores()
+
+
+def test_explicit_flag_wins_and_other_flags_are_kept():
+    res = _probe(5, flags="--xla_cpu_enable_fast_math=false --xla_force_host_platform_device_count=2")
+    assert res["returned"] == 2 and res["devices"] == 2
+    assert res["flags"].startswith("--xla_cpu_enable_fast_math=false")
+
+
+def test_bad_count_names_the_value(monkeypatch):
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    with pytest.raises(ValueError, match="-1"):
+        use_host_devices(-1)
