@@ -83,7 +83,11 @@ class LaneCoeffs(NamedTuple):
 
 
 class LoopState(NamedTuple):
-    """Plant and controller state after the last sample (y, e, u frozen once invalid)."""
+    """Plant and controller state after the last sample.
+
+    y, e and u are frozen once the lane is invalid; x1 and the integral of an invalid
+    lane are left as they come (nothing reads them again).
+    """
 
     x1: jax.Array  # [lanes], first lag state (equals y for FOPDT)
     y: jax.Array  # [lanes], output
@@ -199,11 +203,10 @@ def chunk_step(c: LaneCoeffs, s: LoopState, ud, sim: SimConfig):
     r = jnp.asarray(sim.setpoint, s.y.dtype)
     y_eff = frozen(y_all, s.y)
     samples = ChunkSamples(y_eff, r - y_eff, frozen(u_all, s.u))
-    still = first_bad == length
-    state = LoopState(
-        x1=jnp.where(still, x1, s.x1), y=samples.y[-1],
-        integral=jnp.where(still, integral, s.integral),
-        e=samples.e[-1], u=samples.u[-1], alive=still)
+    # x1 and ∫e of a lane that died are never used again (its samples stay frozen),
+    # so they are not frozen themselves: one select less on the critical path.
+    state = LoopState(x1=x1, y=samples.y[-1], integral=integral, e=samples.e[-1],
+                      u=samples.u[-1], alive=first_bad == length)
     return state, samples
 
 
@@ -292,14 +295,13 @@ def _scan(c: LaneCoeffs, cfg: KernelConfig, dtype, record: bool, accumulate: boo
     n_steps = cfg.sim.n_samples - 1
     n_chunks, rem = divmod(n_steps, cfg.chunk)
 
-    def body(carry, m):
-        state, acc, buf, block = carry
-        n0 = 1 + m * cfg.chunk
+    def body(carry, _):
+        state, acc, buf, block, n0 = carry
         state, acc, buf, block, samples = _advance(c, state, acc, buf, block, n0, cfg.chunk, cfg)
-        return (state, acc, buf, block), (samples if record else None)
+        return (state, acc, buf, block, n0 + cfg.chunk), (samples if record else None)
 
-    (state, acc, buf, block), outs = jax.lax.scan(
-        body, (state, acc, buf, block), jnp.arange(n_chunks, dtype=jnp.int32))
+    (state, acc, buf, block, _), outs = jax.lax.scan(
+        body, (state, acc, buf, block, jnp.int32(1)), None, length=n_chunks)
     tail = None
     if rem:
         n0 = jnp.int32(1 + n_chunks * cfg.chunk)
