@@ -3,10 +3,11 @@
 The library never flips global JAX flags; tests and entry points do, once, here.
 """
 
-import os
+from jaxsim.host import use_host_devices
 
-# Two host devices so that sharding over local devices is exercised on CPU.
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+# Two host devices so that sharding over local devices is exercised on CPU, and the
+# XLA options the entry points set (an XLA_FLAGS given by the caller wins).
+use_host_devices(2)
 
 import jax  # noqa: E402
 

@@ -37,12 +37,7 @@ from __future__ import annotations
 
 import os
 
-# Before jax is imported anywhere: one host device per core, float64 available.
-_CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count="
-                               f"{_CORES}").strip()
-os.environ["JAX_ENABLE_X64"] = "1"
+os.environ["JAX_ENABLE_X64"] = "1"  # before jax is imported anywhere
 
 import argparse
 import dataclasses
@@ -100,6 +95,9 @@ def _args(argv=None) -> argparse.Namespace:
     p.add_argument("--numba-max-lanes", type=int, default=4096,
                    help="largest lane count measured with numba; larger ones are extrapolated")
     p.add_argument("--no-numba", action="store_true", help="skip the numba baseline")
+    p.add_argument("--no-fuse-outputs", action="store_true",
+                   help="leave XLA:CPU's multi-output fusion off (jaxsim.host turns it on), "
+                        "to measure what it brings")
     p.add_argument("--latency-repeats", type=int, default=20, help="timed 16-lane calls for the latency table")
     p.add_argument("--sim-time", type=float, default=4000.0, help="simulation horizon in s (paper: 4000)")
     p.add_argument("--n-samples", type=int, default=40001, help="samples per response (paper: 40001)")
@@ -519,6 +517,7 @@ def environment() -> dict:
     import scipy
 
     import jaxsim
+    from jaxsim.host import cpu_cores
 
     cpu = platform.processor() or "unknown"
     try:
@@ -536,7 +535,7 @@ def environment() -> dict:
     devs = jax.devices()
     return {
         "device_kind": devs[0].device_kind, "platform": devs[0].platform, "devices": len(devs),
-        "cpu": cpu, "cores": _CORES, "python": platform.python_version(), "jax": jax.__version__,
+        "cpu": cpu, "cores": cpu_cores(), "python": platform.python_version(), "jax": jax.__version__,
         "jaxlib": jaxlib.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
         "numba": numba_v, "jaxsim_reward": jaxsim.REWARD_VERSION,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
@@ -559,6 +558,7 @@ def render(env: dict, args, rows: list[Row], numba_rows: dict, numba_info: dict,
     out = ["# jaxsim simulator throughput", ""]
     out.append(f"- device: `{env['device_kind']}` ({env['platform']}, {env['devices']} host devices "
                f"via XLA_FLAGS), CPU: {env['cpu']}, {env['cores']} cores")
+    out.append(f"- XLA_FLAGS: `{env['xla_flags']}`")
     out.append(f"- versions: python {env['python']}, jax {env['jax']}, jaxlib {env['jaxlib']}, "
                f"numpy {env['numpy']}, scipy {env['scipy']}, numba {env['numba']}")
     out.append(f"- horizon {args.sim_time:g} s, {args.n_samples} samples ({steps} steps per "
@@ -658,6 +658,10 @@ def render(env: dict, args, rows: list[Row], numba_rows: dict, numba_info: dict,
 
 def main(argv=None) -> int:
     args = _args(argv)
+    from jaxsim.host import use_host_devices
+
+    # One host device per core (children inherit the flags through the environment).
+    use_host_devices(fuse_outputs=not args.no_fuse_outputs)
     if args.child:
         child_main(json.loads(args.child))
         return 0

@@ -51,9 +51,23 @@ def test_explicit_flag_wins_and_other_flags_are_kept():
     res = _probe(5, flags="--xla_cpu_enable_fast_math=false --xla_force_host_platform_device_count=2")
     assert res["returned"] == 2 and res["devices"] == 2
     assert res["flags"].startswith("--xla_cpu_enable_fast_math=false")
+    assert "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion" in res["flags"]
 
 
-def test_bad_count_names_the_value(monkeypatch):
+def test_multi_output_fusion_is_optional_and_never_overrides(monkeypatch):
     monkeypatch.delenv("XLA_FLAGS", raising=False)
-    with pytest.raises(ValueError, match="-1"):
-        use_host_devices(-1)
+    monkeypatch.setattr("jax._src.xla_bridge.backends_are_initialized", lambda: False)
+    use_host_devices(3, fuse_outputs=False)
+    assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=3"
+    # Backend options the caller chose are left alone.
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_extra_options=xla_cpu_optimize_for_size")
+    assert use_host_devices(4) == 4
+    assert os.environ["XLA_FLAGS"] == ("--xla_backend_extra_options=xla_cpu_optimize_for_size "
+                                       "--xla_force_host_platform_device_count=4")
+
+
+@pytest.mark.parametrize("bad", [0, -1])
+def test_bad_count_names_the_value(monkeypatch, bad):
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    with pytest.raises(ValueError, match=f"got {bad}"):
+        use_host_devices(bad)
