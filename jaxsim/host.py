@@ -6,11 +6,14 @@ use every core, the process must ask XLA for one host device per core *before* i
 first JAX computation. Entry points (the CLIs, the reward server, the benchmarks)
 call :func:`use_host_devices`; a library user can do the same at program start.
 
-The same call turns on XLA:CPU's multi-output fusion (a backend option, off by
-default). Without it every value the kernel's chunk step carries (plant and PID
-state, each S1 sum, the delay buffer) becomes its own fused loop that re-evaluates
-the chunk's chain of steps; with it, loops over the same operands share one pass.
-``python -m benchmark.perf.simulate --no-fuse-outputs`` measures the difference.
+``fuse_outputs=True`` also turns on XLA:CPU's multi-output fusion (a backend option,
+off by default). Without it every value the kernel's chunk step carries (plant and
+PID state, each S1 sum, the delay buffer) becomes its own fused loop that
+re-evaluates the chunk's chain of steps; with it, loops over the same operands share
+one pass. ``python -m benchmark.perf.simulate --fuse-outputs`` measures it: on one
+core the scoring path gains a third or more, on this project's 2-core machine with a
+device per core only a few per cent at 4,096 lanes while 16- to 80-lane calls get
+slower, so the entry points leave it off.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ def _flag(flags: str, name: str) -> str | None:
     return None
 
 
-def use_host_devices(devices: int | None = None, *, fuse_outputs: bool = True) -> int:
+def use_host_devices(devices: int | None = None, *, fuse_outputs: bool = False) -> int:
     """Ask XLA for ``devices`` host devices (default: one per core); returns the count.
 
     With ``fuse_outputs`` also enable XLA:CPU's multi-output fusion. Settings already

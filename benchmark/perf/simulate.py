@@ -95,9 +95,9 @@ def _args(argv=None) -> argparse.Namespace:
     p.add_argument("--numba-max-lanes", type=int, default=4096,
                    help="largest lane count measured with numba; larger ones are extrapolated")
     p.add_argument("--no-numba", action="store_true", help="skip the numba baseline")
-    p.add_argument("--no-fuse-outputs", action="store_true",
-                   help="leave XLA:CPU's multi-output fusion off (jaxsim.host turns it on), "
-                        "to measure what it brings")
+    p.add_argument("--fuse-outputs", action="store_true",
+                   help="turn on XLA:CPU's multi-output fusion (jaxsim.host.use_host_devices("
+                        "fuse_outputs=True)), to measure what it brings")
     p.add_argument("--latency-repeats", type=int, default=20, help="timed 16-lane calls for the latency table")
     p.add_argument("--sim-time", type=float, default=4000.0, help="simulation horizon in s (paper: 4000)")
     p.add_argument("--n-samples", type=int, default=40001, help="samples per response (paper: 40001)")
@@ -661,7 +661,7 @@ def main(argv=None) -> int:
     from jaxsim.host import use_host_devices
 
     # One host device per core (children inherit the flags through the environment).
-    use_host_devices(fuse_outputs=not args.no_fuse_outputs)
+    use_host_devices(fuse_outputs=args.fuse_outputs)
     if args.child:
         child_main(json.loads(args.child))
         return 0

@@ -51,17 +51,18 @@ def test_explicit_flag_wins_and_other_flags_are_kept():
     res = _probe(5, flags="--xla_cpu_enable_fast_math=false --xla_force_host_platform_device_count=2")
     assert res["returned"] == 2 and res["devices"] == 2
     assert res["flags"].startswith("--xla_cpu_enable_fast_math=false")
-    assert "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion" in res["flags"]
+    assert "xla_backend_extra_options" not in res["flags"]  # fusion option is opt-in
 
 
 def test_multi_output_fusion_is_optional_and_never_overrides(monkeypatch):
     monkeypatch.delenv("XLA_FLAGS", raising=False)
     monkeypatch.setattr("jax._src.xla_bridge.backends_are_initialized", lambda: False)
-    use_host_devices(3, fuse_outputs=False)
-    assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=3"
+    use_host_devices(3, fuse_outputs=True)
+    assert os.environ["XLA_FLAGS"] == ("--xla_force_host_platform_device_count=3 "
+                                       "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion")
     # Backend options the caller chose are left alone.
     monkeypatch.setenv("XLA_FLAGS", "--xla_backend_extra_options=xla_cpu_optimize_for_size")
-    assert use_host_devices(4) == 4
+    assert use_host_devices(4, fuse_outputs=True) == 4
     assert os.environ["XLA_FLAGS"] == ("--xla_backend_extra_options=xla_cpu_optimize_for_size "
                                        "--xla_force_host_platform_device_count=4")
 
