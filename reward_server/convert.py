@@ -517,14 +517,14 @@ def _lists(out: Mapping[str, np.ndarray], names: Sequence[str]) -> list[list]:
     return [np.asarray(out[name]).tolist() for name in names]
 
 
+def _rows(out: Mapping[str, np.ndarray], names: Sequence[str]) -> list[dict]:
+    """Per-row ``{field: value}`` dicts: message fields initialised from dicts are built
+    in place, which is faster than building sub-messages and copying them in."""
+    return [dict(zip(names, row)) for row in zip(*_lists(out, names))]
+
+
 def _metrics_and_stability(out: Mapping[str, np.ndarray]) -> tuple[list, list]:
-    m_cols = _lists(out, _METRICS_FIELDS)
-    s_cols = _lists(out, _STABILITY_FIELDS)
-    metrics = [pb.Metrics(**dict(zip(_METRICS_FIELDS, row))) for row in zip(*m_cols)]
-    stability = [
-        pb.Stability(**dict(zip(_STABILITY_FIELDS, row))) for row in zip(*s_cols)
-    ]
-    return metrics, stability
+    return _rows(out, _METRICS_FIELDS), _rows(out, _STABILITY_FIELDS)
 
 
 def score_response_from_columns(
@@ -538,10 +538,7 @@ def score_response_from_columns(
 ) -> pb.ScoreResponse:
     """Encode ``jaxsim.evaluate``'s output (and the simulated gains) as a ScoreResponse."""
     metrics, stability = _metrics_and_stability(out)
-    comps = [
-        pb.RewardComponents(**dict(zip(_COMPONENT_FIELDS, row)))
-        for row in zip(*_lists(out, _COMPONENT_FIELDS))
-    ]
+    comps = _rows(out, _COMPONENT_FIELDS)
     reward, success, failure = _lists(out, _TOP_FIELDS)
     pkp, pki, pkd = (
         np.asarray(parsed[f"parsed_{g}"]).tolist() for g in ("kp", "ki", "kd")
@@ -550,7 +547,7 @@ def score_response_from_columns(
         pb.ScoreResult(
             reward=reward[i],
             components=comps[i],
-            parsed=pb.Gains(kp=pkp[i], ki=pki[i], kd=pkd[i]),
+            parsed={"kp": pkp[i], "ki": pki[i], "kd": pkd[i]},
             metrics=metrics[i],
             stability=stability[i],
             success=success[i],
