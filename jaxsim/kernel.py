@@ -28,11 +28,16 @@ The same chunk step serves every path: ``score_kernel`` accumulates the S1
 quantities inside the scan (no [lanes, N] array), ``features_kernel`` also keeps y
 (for the peak features), ``trajectory_kernel`` stacks y, u and e.
 
-What costs time on a CPU (measured, benchmark/perf/simulate.py): not the arithmetic
-but the per-lane gather of the delayed window and the block write, i.e. memory
-traffic through the ring buffer, plus a fixed cost per scan iteration; chunks of 8
-and blocks of a few hundred lanes per core (buffers cache-resident) are the best
-trade-off found. A time-major buffer beat a lane-major mirrored one by ~15 %.
+What costs time on a CPU (measured, benchmark/perf/simulate.py): the delay line
+alone (the gather of each chunk's window and the block write; its ``delay`` rows)
+takes about a third of the scoring path. The rest is how XLA:CPU compiles the chunk
+step: without multi-output fusion each carried value becomes its own fused loop
+that re-evaluates the chunk's chain, and every such loop is a thunk dispatched per
+iteration. Chunks of 8 and blocks of a few hundred lanes per core (buffers
+cache-resident) are the best trade-off found; a time-major buffer beat a lane-major
+mirrored one by ~15 %, a skewed buffer (per-lane scatter on write, one dynamic slice
+on read) was slower, and carrying the chunk start in the scan state instead of
+scanning over chunk indices let the chain's loops vectorise (~20 %).
 """
 
 from __future__ import annotations
