@@ -37,7 +37,8 @@ iteration. Chunks of 8 and blocks of a few hundred lanes per core (buffers
 cache-resident) are the best trade-off found; a time-major buffer beat a lane-major
 mirrored one by ~15 %, a skewed buffer (per-lane scatter on write, one dynamic slice
 on read) was slower, and carrying the chunk start in the scan state instead of
-scanning over chunk indices let the chain's loops vectorise (~20 %).
+scanning over chunk indices let the chain's loops vectorise (with not re-freezing
+the state of dead lanes: 4,484 -> 5,686 traj/s at 4,096 lanes).
 """
 
 from __future__ import annotations
