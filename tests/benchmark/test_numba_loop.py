@@ -58,3 +58,38 @@ def test_per_step_scan_baseline_matches_scoring_path():
                        tau2=np.where(TAU2 > 0, TAU2, np.nan), theta=THETA, kp=KP, ki=KI, kd=KD)
     iae = perf.scan_baseline(SIM.sim_time, SIM.n_samples, "float64")(cases)
     np.testing.assert_allclose(iae, _reference().iae, rtol=1e-9)
+
+
+def test_delay_line_floor_runs_the_kernels_delay_line():
+    """The `delay` benchmark row moves the kernel's ring buffer for real: its checksum
+    equals the same delay-line recurrence written out in NumPy."""
+    from benchmark.perf import simulate as perf
+
+    sim = jaxsim.SimConfig(sim_time=40.0, n_samples=401)
+    theta = np.array([0.95, 2.0, 3.37])  # lags 10, 20, 34 samples (>= one chunk of 8)
+    n = len(theta)
+    cases = perf.Cases(system=np.full(n, "fopdt", dtype=object), k=np.ones(n), t=np.full(n, 50.0),
+                       tau1=np.full(n, np.nan), tau2=np.full(n, np.nan), theta=theta,
+                       kp=np.array([1.0, 2.0, 0.5]), ki=np.zeros(n), kd=np.zeros(n))
+    config = jaxsim.EvalConfig(sim=sim, max_theta=10.0, features=False, lane_buckets=(16,))
+    got = perf.delay_line_floor(config)(cases)
+
+    chunk, dt = 8, sim.dt
+    lag = np.ceil(theta / dt).astype(int)
+    w0 = 1.0 - (lag - theta / dt)
+    n_chunks = (sim.n_samples - 1) // chunk
+    want = []
+    for i in range(n):
+        u = {0: cases.kp[i]}  # u[0]; u[<0] = 0
+
+        def window(n0, i=i, u=u):
+            return [u.get(n0 - 1 - lag[i] + j, 0.0) for j in range(chunk + 1)]
+
+        for m in range(n_chunks):
+            n0 = 1 + m * chunk
+            block = window(n0)
+            for j in range(chunk):
+                u[n0 + j] = 0.5 * (block[j] + block[j + 1]) * w0[i]
+        want.append(sum(window(1 + n_chunks * chunk)))
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    assert np.all(np.asarray(want) != 0)
