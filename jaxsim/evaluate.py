@@ -135,6 +135,19 @@ def _devices(config: EvalConfig):
     return devs if (config.shard and len(devs) > 1) else devs[:1]
 
 
+MIN_LANES_PER_DEVICE = 8
+
+
+def _block_devices(lanes: int, n_dev: int) -> int:
+    """How many of ``n_dev`` devices a block of ``lanes`` lanes is split over.
+
+    All of them, but at least MIN_LANES_PER_DEVICE lanes each: every device pays a
+    fixed cost per scan iteration, so on a many-core host a 16-lane call is not
+    spread (and padded) over dozens of one-lane devices.
+    """
+    return max(1, min(n_dev, lanes // MIN_LANES_PER_DEVICE))
+
+
 @functools.lru_cache(maxsize=None)
 def _runner(cfg: _sim.KernelConfig, n_dev: int, mode: str):
     """A jitted (optionally device-sharded) kernel: mode "score", "features" or "trajectory"."""
@@ -212,10 +225,11 @@ def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, mode: str, 
         group = group[np.argsort(lag[group], kind="stable")]
         for idx in _blocks(group, config.lane_buckets):
             size = _bucket(len(idx), config.lane_buckets)
-            size = -(-size // n_dev) * n_dev
+            block_dev = _block_devices(size, n_dev)
+            size = -(-size // block_dev) * block_dev
             coeffs = _sim.lane_coeffs(_padded(plants, idx, size), _padded(gains, idx, size),
                                       config.sim, dtype)
-            out = _executable(cfg, n_dev, mode, coeffs)(coeffs)
+            out = _executable(cfg, block_dev, mode, coeffs)(coeffs)
             yield idx, jax.tree.map(lambda a: np.asarray(a)[: len(idx)], out)
             if on_block is not None:
                 on_block(len(idx))
@@ -544,14 +558,15 @@ def warmup(config: EvalConfig = EvalConfig()) -> None:
     mode = _mode(config)
     dtype = config.jnp_dtype
     for count in config.lane_buckets:
-        size = -(-count // n_dev) * n_dev
+        block_dev = _block_devices(count, n_dev)
+        size = -(-count // block_dev) * block_dev
         ones = np.ones(size)
         for lag in lags:
             theta = np.full(size, min(config.max_theta, lag * dt))
             plants = PlantBatch(ones, ones * 10.0, ones * 5.0, theta)
             gains = Gains(ones, ones * 0.01, ones)
             (cfg, _), = _kernel_configs(_sim.delay_lag(theta, config.sim), config)
-            _executable(cfg, n_dev, mode, _sim.lane_coeffs(plants, gains, config.sim, dtype))
+            _executable(cfg, block_dev, mode, _sim.lane_coeffs(plants, gains, config.sim, dtype))
         ones = np.ones(count)
         plants = PlantBatch(ones, ones * 10.0, ones * 5.0, np.full(count, min(config.max_theta, dt)))
         stability_checks(plants, Gains(ones, ones * 0.01, ones), config)

@@ -269,13 +269,15 @@ def delay_line_floor(config):
         return block.sum(axis=0)
 
     n_dev = len(ev._devices(config))
-    if n_dev > 1:
-        mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:n_dev]), ("lanes",))
+
+    @functools.lru_cache(maxsize=None)
+    def jitted(block_dev: int):  # as evaluate splits a block over its devices
+        if block_dev == 1:
+            return jax.jit(line)
+        mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:block_dev]), ("lanes",))
         spec = jax.sharding.PartitionSpec("lanes")
-        fn = jax.jit(jax.shard_map(line, mesh=mesh, in_specs=spec, out_specs=spec,
-                                   check_vma=False))
-    else:
-        fn = jax.jit(line)
+        return jax.jit(jax.shard_map(line, mesh=mesh, in_specs=spec, out_specs=spec,
+                                     check_vma=False))
 
     def run(cases: Cases) -> np.ndarray:
         plants, gains = cases.batches()
@@ -283,10 +285,12 @@ def delay_line_floor(config):
         order = np.argsort(lag, kind="stable")  # as evaluate sorts lanes by delay
         out = []
         for idx in ev._blocks(order, config.lane_buckets):
-            size = -(-ev._bucket(len(idx), config.lane_buckets) // n_dev) * n_dev
+            size = ev._bucket(len(idx), config.lane_buckets)
+            block_dev = ev._block_devices(size, n_dev)
+            size = -(-size // block_dev) * block_dev
             c = K.lane_coeffs(ev._padded(plants, idx, size), ev._padded(gains, idx, size),
                               config.sim, config.jnp_dtype)
-            out.append(np.asarray(fn(c))[: len(idx)])
+            out.append(np.asarray(jitted(block_dev)(c))[: len(idx)])
         return np.concatenate(out)
 
     return run
@@ -451,9 +455,11 @@ def bucket_of(lanes: int, n_dev: int) -> str:
     """The compiled lane bucket a call of ``lanes`` lanes runs in (EvalConfig default buckets)."""
     import jaxsim
 
+    ev = sys.modules["jaxsim.evaluate"]
     buckets = jaxsim.EvalConfig().lane_buckets
     size = next((b for b in buckets if lanes <= b), buckets[-1])
-    size = -(-size // n_dev) * n_dev
+    block_dev = ev._block_devices(size, n_dev)
+    size = -(-size // block_dev) * block_dev
     blocks = -(-lanes // buckets[-1]) if lanes > buckets[-1] else 1
     return f"{size}" if blocks == 1 else f"{blocks}x{size}"
 

@@ -324,3 +324,14 @@ def test_single_lane_simulate_traces_once(compiles):
     for kp in (0.7, 1.1, 2.3):
         SINGLE(1.0, 15.0, 3.0, 7.5, kp, 0.02, 0.5)
     assert compiles.count == before
+
+
+def test_small_blocks_are_not_spread_over_many_devices():
+    """Every device of a block gets >= MIN_LANES_PER_DEVICE lanes (a 16-lane call on a
+    64-core host stays on 2 devices); large blocks use them all."""
+    ev = _evaluate
+    per = ev.MIN_LANES_PER_DEVICE
+    assert ev._block_devices(16, 64) == 16 // per
+    assert ev._block_devices(512, 64) == 64
+    assert ev._block_devices(1, 2) == 1
+    assert ev._block_devices(4 * per, 2) == 2
