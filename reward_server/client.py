@@ -232,6 +232,26 @@ class _ClientBase:
         self.server_settings = convert.settings_dict(response.sim, response.criteria)
 
     @staticmethod
+    def _score_request(
+        system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion, trajectories,
+        truncated, group_id,
+    ) -> tuple[pb.ScoreRequest, dict[str, np.ndarray]]:
+        """The ScoreRequest of ``score``'s columns and the input columns it echoes."""
+        if trajectories:
+            raise ValueError(
+                "score(trajectories=True) is not sent over the wire; "
+                "use simulate(..., trajectories=True) for y/u/e"
+            )
+        request = convert.score_request_from_columns(
+            system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion,
+            truncated=truncated, group_id=group_id,
+        )
+        inputs = convert.echo_inputs(
+            system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion, truncated
+        )
+        return request, inputs
+
+    @staticmethod
     def _score_output(
         response: pb.ScoreResponse, inputs: dict[str, Any]
     ) -> dict[str, np.ndarray]:
@@ -343,31 +363,8 @@ class RewardClient(_ClientBase):
           RewardVersionError: the server's reward version is not the expected one.
           ValueError: ``trajectories=True`` (use :meth:`simulate`) or ragged columns.
         """
-        if trajectories:
-            raise ValueError(
-                "score(trajectories=True) is not sent over the wire; "
-                "use RewardClient.simulate(..., trajectories=True) for y/u/e"
-            )
-        request = convert.score_request_from_columns(
-            system,
-            k,
-            t,
-            tau1,
-            tau2,
-            theta,
-            kp,
-            ki,
-            kd,
-            prev_iae,
-            completion,
-            truncated=truncated,
-            group_id=group_id,
-        )
-        response = self.score_request(request, timeout)
-        inputs = convert.echo_inputs(
-            system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion, truncated
-        )
-        return self._score_output(response, inputs)
+        request, inputs = self._score_request(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion, trajectories, truncated, group_id)
+        return self._score_output(self.score_request(request, timeout), inputs)
 
     def simulate(
         self,
@@ -507,30 +504,8 @@ class AsyncRewardClient(_ClientBase):
         timeout=None,
     ) -> dict[str, np.ndarray]:
         """Awaitable :meth:`RewardClient.score`."""
-        if trajectories:
-            raise ValueError(
-                "score(trajectories=True) is not sent over the wire; use simulate()"
-            )
-        request = convert.score_request_from_columns(
-            system,
-            k,
-            t,
-            tau1,
-            tau2,
-            theta,
-            kp,
-            ki,
-            kd,
-            prev_iae,
-            completion,
-            truncated=truncated,
-            group_id=group_id,
-        )
-        response = await self.score_request(request, timeout)
-        inputs = convert.echo_inputs(
-            system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion, truncated
-        )
-        return self._score_output(response, inputs)
+        request, inputs = self._score_request(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion, trajectories, truncated, group_id)
+        return self._score_output(await self.score_request(request, timeout), inputs)
 
     async def simulate(
         self,
