@@ -54,11 +54,6 @@ scored normally.
 """
 
 
-def _configure_jax(devices: int | None) -> None:
-    from .host import use_host_devices
-    use_host_devices(devices)
-
-
 def _format(value) -> str:
     if value is None:
         return ""
@@ -200,7 +195,8 @@ def main(argv=None) -> int:
     if args.command == "evaluate":
         if args.block_rows < 1:
             raise SystemExit(f"error: --block-rows must be >= 1, got {args.block_rows}")
-        _configure_jax(args.devices)
+        from .host import use_host_devices
+        use_host_devices(args.devices)  # before the first JAX computation
         try:
             from .config import SimConfig
             SimConfig(sim_time=args.sim_time, n_samples=args.n_samples, y_bound=args.y_bound)

@@ -148,17 +148,21 @@ def _block_devices(lanes: int, n_dev: int) -> int:
     return max(1, min(n_dev, lanes // MIN_LANES_PER_DEVICE))
 
 
+def _lane_sharded(fn, n_dev: int):
+    """``jax.jit`` of ``fn`` (lane-wise on pytrees of [lanes] arrays), with the lanes
+    split over the first ``n_dev`` local devices when there are several."""
+    if n_dev == 1:
+        return jax.jit(fn)
+    mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:n_dev]), ("lanes",))
+    spec = jax.sharding.PartitionSpec("lanes")  # every leaf is [lanes]
+    return jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
+
+
 @functools.lru_cache(maxsize=None)
 def _runner(cfg: _sim.KernelConfig, n_dev: int, mode: str):
     """A jitted (optionally device-sharded) kernel: mode "score", "features" or "trajectory"."""
     kernel = _sim.KERNELS[mode]
-    if n_dev == 1:
-        return jax.jit(lambda c: kernel(c, cfg))
-    mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:n_dev]), ("lanes",))
-    spec = jax.sharding.PartitionSpec("lanes")  # every LaneCoeffs field is [lanes]
-    mapped = jax.shard_map(lambda c: kernel(c, cfg), mesh=mesh, in_specs=spec,
-                           out_specs=spec, check_vma=False)
-    return jax.jit(mapped)
+    return _lane_sharded(lambda c: kernel(c, cfg), n_dev)
 
 
 _COMPILED: dict = {}

@@ -272,12 +272,7 @@ def delay_line_floor(config):
 
     @functools.lru_cache(maxsize=None)
     def jitted(block_dev: int):  # as evaluate splits a block over its devices
-        if block_dev == 1:
-            return jax.jit(line)
-        mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:block_dev]), ("lanes",))
-        spec = jax.sharding.PartitionSpec("lanes")
-        return jax.jit(jax.shard_map(line, mesh=mesh, in_specs=spec, out_specs=spec,
-                                     check_vma=False))
+        return ev._lane_sharded(line, block_dev)
 
     def run(cases: Cases) -> np.ndarray:
         plants, gains = cases.batches()
