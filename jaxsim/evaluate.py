@@ -169,6 +169,23 @@ _COMPILED: dict = {}
 _COMPILE_LOCK = threading.Lock()
 
 
+# XLA:CPU options for the kernels, per compilation (so they hold for library users
+# too; ignored elsewhere). 512-bit vectors where the CPU has them: lanes are the
+# minor axis of every array, so wider vectors are plain throughput (measured
+# +15-20 % at 4,096 lanes on an AVX-512 Xeon; LLVM keeps 256 bits on AVX2-only
+# CPUs). No YNNPACK fusions: at a few hundred lanes per device XLA hands the
+# chunk's sums to a library that runs them on its own thread pool, which made a
+# 512-lane block on one device 2.5x slower than with XLA's own loops.
+CPU_COMPILER_OPTIONS = {
+    "xla_cpu_prefer_vector_width": 512,
+    "xla_cpu_experimental_ynn_fusion_type": "",
+}
+
+
+def _compiler_options() -> dict:
+    return CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else {}
+
+
 def _executable(cfg: _sim.KernelConfig, n_dev: int, mode: str, coeffs: _sim.LaneCoeffs):
     """The compiled kernel for these static settings and this lane count (cached).
 
@@ -181,7 +198,8 @@ def _executable(cfg: _sim.KernelConfig, n_dev: int, mode: str, coeffs: _sim.Lane
         with _COMPILE_LOCK:
             exe = _COMPILED.get(key)
             if exe is None:
-                exe = _runner(cfg, n_dev, mode).lower(coeffs).compile()
+                exe = _runner(cfg, n_dev, mode).lower(coeffs).compile(
+                    compiler_options=_compiler_options())
                 _COMPILED[key] = exe
     return exe
 

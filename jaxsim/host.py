@@ -6,14 +6,23 @@ use every core, the process must ask XLA for one host device per core *before* i
 first JAX computation. Entry points (the CLIs, the reward server, the benchmarks)
 call :func:`use_host_devices`; a library user can do the same at program start.
 
-``fuse_outputs=True`` also turns on XLA:CPU's multi-output fusion (a backend option,
-off by default). Without it every value the kernel's chunk step carries (plant and
-PID state, each S1 sum, the delay buffer) becomes its own fused loop that
-re-evaluates the chunk's chain of steps; with it, loops over the same operands share
-one pass. ``python -m benchmark.perf.simulate --fuse-outputs`` measures it: on one
-core the scoring path gains a third or more, on this project's 2-core machine with a
-device per core only a few per cent at 4,096 lanes while 16- to 80-lane calls get
-slower, so the entry points leave it off.
+Two XLA:CPU backend options matter as much as the device count, and both can only
+be set here, before JAX starts (they are not per-compilation options):
+
+- ``compile_loops=True`` (default) raises the byte limit under which XLA:CPU
+  compiles a whole ``while`` loop into one function (1 kB by default). Above it,
+  every fused loop of the body is a separate kernel that the runtime dispatches
+  each iteration, so a scan whose body has ~60 small fusions spends most of its
+  time dispatching. Compiled whole, a 16-lane scoring call fell from 15 ms to 4 ms
+  and 4,096 lanes went from 5,700 to about 8,000 trajectories/s (with the kernels'
+  512-bit vectors). Results are bit-identical: the same fusions run, in the same
+  order.
+- ``fuse_outputs=True`` turns on multi-output fusion: loops over the same operands
+  share one pass instead of each re-evaluating the chunk's chain of steps. With
+  compiled loops it is worth another ~45 % at 4,096 lanes (about 11,700
+  trajectories/s) but doubles a 16-lane call (4 -> 8 ms), so it is for batch work
+  (the jaxsim and benchmark CLIs, ``benchmark.perf.simulate``), not for the reward
+  server's small calls.
 """
 
 from __future__ import annotations
@@ -24,6 +33,9 @@ import warnings
 _DEVICES = "--xla_force_host_platform_device_count"
 _EXTRA = "--xla_backend_extra_options"
 _FUSE = "xla_cpu_use_multi_output_fusion"
+# Bytes a while loop may touch and still be compiled as one function: any loop.
+_LOOPS = "xla_cpu_small_while_loop_byte_threshold"
+_ANY_LOOP = str(10**15)
 
 
 def cpu_cores() -> int:
@@ -40,24 +52,45 @@ def _flag(flags: str, name: str) -> str | None:
     return None
 
 
-def use_host_devices(devices: int | None = None, *, fuse_outputs: bool = False) -> int:
+def _backend_options(given: str | None, wanted: dict[str, str | None]) -> str | None:
+    """``given`` (comma-separated key[=value]) plus the ``wanted`` keys it lacks, or
+    None when nothing is missing. A key the caller set keeps the caller's value."""
+    items = [i for i in (given or "").split(",") if i]
+    present = {i.split("=", 1)[0] for i in items}
+    missing = [k if v is None else f"{k}={v}" for k, v in wanted.items() if k not in present]
+    return ",".join(items + missing) if missing else None
+
+
+def use_host_devices(devices: int | None = None, *, fuse_outputs: bool = False,
+                     compile_loops: bool = True) -> int:
     """Ask XLA for ``devices`` host devices (default: one per core); returns the count.
 
-    With ``fuse_outputs`` also enable XLA:CPU's multi-output fusion. Settings already
-    present in ``XLA_FLAGS`` win: a device count there is returned unchanged, and
-    existing backend options are left alone. Has no effect once JAX has initialised
-    its backends (reported as a warning), because XLA reads the flags only then.
+    ``compile_loops`` and ``fuse_outputs`` add the backend options described in the
+    module docstring. Settings already in ``XLA_FLAGS`` win: a device count there is
+    returned unchanged, and a backend option the caller set keeps its value (the
+    missing ones are added). Has no effect once JAX has initialised its backends
+    (reported as a warning), because XLA reads the flags only then.
     """
     flags = os.environ.get("XLA_FLAGS", "")
     given = _flag(flags, _DEVICES)
     n = int(given) if given is not None else (int(devices) if devices is not None else cpu_cores())
     if n < 1:
         raise ValueError(f"devices must be >= 1, got {devices!r}")
+    wanted: dict[str, str | None] = {}
+    if compile_loops:
+        wanted[_LOOPS] = _ANY_LOOP
+    if fuse_outputs:
+        wanted[_FUSE] = None
+    old_extra = _flag(flags, _EXTRA)
+    new_extra = _backend_options(old_extra, wanted)
+    items = flags.split()
+    if new_extra is not None:
+        items = [i for i in items if not i.startswith(_EXTRA + "=")]
     add = []
     if given is None:
         add.append(f"{_DEVICES}={n}")
-    if fuse_outputs and _flag(flags, _EXTRA) is None:
-        add.append(f"{_EXTRA}={_FUSE}")
+    if new_extra is not None:
+        add.append(f"{_EXTRA}={new_extra}")
     if not add:
         return n
     try:
@@ -69,5 +102,5 @@ def use_host_devices(devices: int | None = None, *, fuse_outputs: bool = False) 
         warnings.warn(f"JAX is already initialised; {' '.join(add)} ignored "
                       "(call use_host_devices before the first JAX computation)", stacklevel=2)
         return n
-    os.environ["XLA_FLAGS"] = " ".join([flags, *add]).strip()
+    os.environ["XLA_FLAGS"] = " ".join([*items, *add])
     return n
