@@ -58,9 +58,10 @@ class EvalConfig:
       dtype: "float64" (default; needs ``jax_enable_x64``) or "float32".
       lane_buckets: lane counts that kernels are compiled for; a batch is padded to
         the next bucket, larger batches run in blocks of the largest. On a CPU the
-        delay buffers of a block should stay cache-resident (16 KB per lane at
-        max_theta = 200 s): blocks of 512 lanes (256 per core) ran about 2.5x faster
-        per lane than blocks of 4096 (benchmark/perf/simulate.py).
+        delay buffers of a block should stay in each core's L2 cache (16 KB per lane
+        at max_theta = 200 s): blocks of 256 lanes (128 per core, 2 MB of buffer)
+        ran as fast as 512 and 12 % faster than one block of 4,096 (1.5x with
+        multi-output fusion, see ``jaxsim.host``).
       max_theta: largest dead time in s to accept; fixes the delay-buffer length, so
         that ``warmup`` compiles every kernel a server will ever need. None sizes the
         buffer from each batch (rounded up to a power of two).
@@ -76,7 +77,7 @@ class EvalConfig:
     sim: SimConfig = SimConfig()
     criteria: Criteria = Criteria()
     dtype: str = "float64"
-    lane_buckets: tuple[int, ...] = (16, 64, 256, 512)
+    lane_buckets: tuple[int, ...] = (16, 64, 256)
     max_theta: float | None = None
     features: bool = True
     sample_interval: float | None = None
@@ -326,28 +327,30 @@ def simulate_trajectories_arrays(plants: PlantBatch, gains: Gains, config: EvalC
 
 
 @functools.lru_cache(maxsize=None)
-def _stability_fn(n_grid: int, n_bisect: int):
-    def fn(k, tau1, tau2, theta, kp, ki, kd):
-        routh = _stability.routh_hurwitz_stable(k, tau1, tau2, theta, kp, ki, kd)
-        marg = _stability.margins(k, tau1, tau2, theta, kp, ki, kd, n_grid=n_grid,
-                                  n_bisect=n_bisect)
+def _stability_fn(n_grid: int, n_bisect: int, n_dev: int):
+    def fn(args):
+        routh = _stability.routh_hurwitz_stable(*args)
+        marg = _stability.margins(*args, n_grid=n_grid, n_bisect=n_bisect)
         return routh, marg
-    return jax.jit(fn)
+    return _lane_sharded(fn, n_dev)
 
 
 def stability_checks(plants: PlantBatch, gains: Gains, config: EvalConfig = EvalConfig()):
-    """Routh verdict and exact-delay margins per lane, padded to the lane buckets."""
+    """Routh verdict and exact-delay margins per lane, padded to the lane buckets and
+    split over the local devices like the simulation blocks."""
     n = plants.k.shape[0]
     routh = np.zeros(n, bool)
     fields = {name: np.full(n, np.nan) for name in _stability.Margins._fields}
     fields["has_crossover"] = np.zeros(n, bool)
-    fn = _stability_fn(config.n_grid, config.n_bisect)
+    n_dev = len(_devices(config))
     dtype = config.jnp_dtype
     for idx in _blocks(np.arange(n), config.lane_buckets):
         size = _bucket(len(idx), config.lane_buckets)
-        args = [np.asarray(a, np.float64).astype(dtype)
-                for a in (*_padded(plants, idx, size), *_padded(gains, idx, size))]
-        r, marg = fn(*args)
+        block_dev = _block_devices(size, n_dev)
+        size = -(-size // block_dev) * block_dev
+        args = tuple(np.asarray(a, np.float64).astype(dtype)
+                     for a in (*_padded(plants, idx, size), *_padded(gains, idx, size)))
+        r, marg = _stability_fn(config.n_grid, config.n_bisect, block_dev)(args)
         routh[idx] = np.asarray(r)[: len(idx)]
         for name in marg._fields:
             fields[name][idx] = np.asarray(getattr(marg, name))[: len(idx)]

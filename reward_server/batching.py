@@ -143,7 +143,7 @@ class MicroBatcher:
         max_lanes: int = 4096,
         max_wait_s: float = 0.005,
         enabled: bool = True,
-        lane_buckets: Sequence[int] = (16, 80, 256, 512),
+        lane_buckets: Sequence[int] = (16, 80, 256),
     ):
         if max_lanes < 1:
             raise ValueError(f"max_lanes must be >= 1, got {max_lanes}")

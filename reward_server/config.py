@@ -66,7 +66,7 @@ class ServerConfig:
         "largest dead time a request may carry, s; fixes the compiled delay-buffer size",
     )
     lane_buckets: tuple[int, ...] = _opt(
-        (16, 80, 256, 512),
+        (16, 80, 256),
         "compiled batch sizes; every call is padded up to one of them (all are compiled "
         "at start-up, before health turns SERVING); 80 holds one GRPO step of 5 ranks x 16",
     )

@@ -81,9 +81,9 @@ def _args(argv=None) -> argparse.Namespace:
     )
     p.add_argument(
         "--lane-buckets",
-        default="16,80,256,512",
-        help="compiled batch sizes of the servers and the in-process baseline (80 = one "
-        "GRPO step of 5 x 16)",
+        default=None,
+        help="compiled batch sizes of the servers and the in-process baseline, "
+        "comma-separated (default: the server's, 16,80,256; 80 = one GRPO step of 5 x 16)",
     )
     p.add_argument(
         "--seed", type=int, default=0, help="seed of the random plants and gains"
@@ -224,7 +224,8 @@ def main(argv=None) -> int:
     from reward_server.server import create_server
     from reward_server.service import eval_config
 
-    buckets = tuple(int(b) for b in args.lane_buckets.split(","))
+    buckets = (ServerConfig().lane_buckets if args.lane_buckets is None
+               else tuple(int(b) for b in args.lane_buckets.split(",")))
     base = dict(
         sim_time=args.sim_time,
         n_samples=args.n_samples,
