@@ -60,8 +60,7 @@ class EvalConfig:
         the next bucket, larger batches run in blocks of the largest. On a CPU the
         delay buffers of a block should stay in each core's L2 cache (16 KB per lane
         at max_theta = 200 s): blocks of 256 lanes (128 per core, 2 MB of buffer)
-        ran as fast as 512 and 12 % faster than one block of 4,096 (1.5x with
-        multi-output fusion, see ``jaxsim.host``).
+        ran as fast as 512 and 12 % faster than one block of 4,096.
       max_theta: largest dead time in s to accept; fixes the delay-buffer length, so
         that ``warmup`` compiles every kernel a server will ever need. None sizes the
         buffer from each batch (rounded up to a power of two).

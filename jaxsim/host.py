@@ -6,23 +6,15 @@ use every core, the process must ask XLA for one host device per core *before* i
 first JAX computation. Entry points (the CLIs, the reward server, the benchmarks)
 call :func:`use_host_devices`; a library user can do the same at program start.
 
-Two XLA:CPU backend options matter as much as the device count, and both can only
-be set here, before JAX starts (they are not per-compilation options):
-
-- ``compile_loops=True`` (default) raises the byte limit under which XLA:CPU
-  compiles a whole ``while`` loop into one function (1 kB by default). Above it,
-  every fused loop of the body is a separate kernel that the runtime dispatches
-  each iteration, so a scan whose body has ~60 small fusions spends most of its
-  time dispatching. Compiled whole, a 16-lane scoring call fell from 15 ms to 4 ms
-  and 4,096 lanes went from 5,700 to about 8,000 trajectories/s (with the kernels'
-  512-bit vectors). Results are bit-identical: the same fusions run, in the same
-  order.
-- ``fuse_outputs=True`` turns on multi-output fusion: loops over the same operands
-  share one pass instead of each re-evaluating the chunk's chain of steps. With
-  compiled loops it is worth another ~45 % at 4,096 lanes (about 11,700
-  trajectories/s) but doubles a 16-lane call (4 -> 8 ms), so it is for batch work
-  (the jaxsim and benchmark CLIs, ``benchmark.perf.simulate``), not for the reward
-  server's small calls.
+One XLA:CPU backend option matters as much as the device count, and it can only be
+set here, before JAX starts (it is not a per-compilation option): the byte limit
+under which XLA:CPU compiles a whole ``while`` loop into one function (1 kB by
+default). Above it, every fused loop of the body is a separate kernel that the
+runtime dispatches on each iteration, and the simulation's scan (one iteration per
+8 samples, a few dozen small fused loops each) spent most of its time dispatching.
+``compile_loops=True`` (the default) lifts the limit; see benchmark/perf for what
+it is worth. The kernels' own per-compilation options are in ``jaxsim.evaluate``
+(``CPU_COMPILER_OPTIONS``).
 """
 
 from __future__ import annotations
@@ -32,7 +24,6 @@ import warnings
 
 _DEVICES = "--xla_force_host_platform_device_count"
 _EXTRA = "--xla_backend_extra_options"
-_FUSE = "xla_cpu_use_multi_output_fusion"
 # Bytes a while loop may touch and still be compiled as one function: any loop.
 _LOOPS = "xla_cpu_small_while_loop_byte_threshold"
 _ANY_LOOP = str(10**15)
@@ -61,12 +52,10 @@ def _backend_options(given: str | None, wanted: dict[str, str | None]) -> str | 
     return ",".join(items + missing) if missing else None
 
 
-def use_host_devices(devices: int | None = None, *, fuse_outputs: bool = False,
-                     compile_loops: bool = True) -> int:
+def use_host_devices(devices: int | None = None, *, compile_loops: bool = True) -> int:
     """Ask XLA for ``devices`` host devices (default: one per core); returns the count.
 
-    ``compile_loops`` and ``fuse_outputs`` add the backend options described in the
-    module docstring. Settings already in ``XLA_FLAGS`` win: a device count there is
+    ``compile_loops`` adds the backend option described in the module docstring. Settings already in ``XLA_FLAGS`` win: a device count there is
     returned unchanged, and a backend option the caller set keeps its value (the
     missing ones are added). Has no effect once JAX has initialised its backends
     (reported as a warning), because XLA reads the flags only then.
@@ -79,8 +68,6 @@ def use_host_devices(devices: int | None = None, *, fuse_outputs: bool = False,
     wanted: dict[str, str | None] = {}
     if compile_loops:
         wanted[_LOOPS] = _ANY_LOOP
-    if fuse_outputs:
-        wanted[_FUSE] = None
     old_extra = _flag(flags, _EXTRA)
     new_extra = _backend_options(old_extra, wanted)
     items = flags.split()

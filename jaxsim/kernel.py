@@ -18,9 +18,9 @@ delay is a constant integer lag plus a constant interpolation weight per lane. T
 scan advances ``chunk`` steps per iteration, with chunk <= max(L, 1): every delayed
 sample a chunk needs was written by an earlier chunk, so one gather reads them all
 and one contiguous slice writes the chunk's controls back into a ring buffer (the
-scan state; ``buffer_len`` > L, a multiple of ``chunk``). Inside the chunk the
-steps are unrolled straight-line elementwise code with precomputed coefficients
-(dt/τ, Kd/dt), which XLA fuses; validity is decided once per chunk. Lanes are
+scan state; ``buffer_len`` > L, a multiple of ``chunk``). Inside the chunk a short
+loop runs the steps with precomputed coefficients (dt/τ, Kd/dt); validity and the
+S1 sums are then taken once per chunk over its samples. Lanes are
 partitioned by chunk class and delay bucket by the caller (see ``evaluate``), so a
 new delay rarely means a new compile.
 
@@ -179,22 +179,30 @@ def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype) -> Lane
 def chunk_step(c: LaneCoeffs, s: LoopState, ud, sim: SimConfig):
     """Advance the loop over one chunk given its delayed inputs ``ud`` [length, lanes].
 
-    The steps are unrolled straight-line code over a small state (x1, y, ∫e), which
-    XLA fuses. Validity is decided afterwards for the whole chunk: a lane whose y or
+    The steps run as a short loop over a small state (x1, y, ∫e), each writing its
+    y and u into the chunk's [length, lanes] samples. Validity is decided afterwards
+    for the whole chunk: a lane whose y or
     u first fails at step j keeps the samples of step j-1 from then on, exactly as a
     per-step check would, because no later value of a dead lane is ever used.
     Returns the new state and the chunk's samples (the one step function of both the
     scoring and the trajectory path).
     """
     length = ud.shape[0]
-    x1, y, integral, y_prev = s.x1, s.y, s.integral, s.y
-    ys, us = [], []
-    for j in range(length):
-        x1, y, integral, u = step(c, x1, y, integral, y_prev, ud[j], sim)
-        y_prev = y
-        ys.append(y)
-        us.append(u)
-    y_all, u_all = jnp.stack(ys), jnp.stack(us)
+
+    def one(j, carry):
+        x1, y, integral, y_all, u_all = carry
+        x1, y_new, integral, u = step(c, x1, y, integral, y, ud[j], sim)
+        y_all = jax.lax.dynamic_update_index_in_dim(y_all, y_new, j, 0)
+        u_all = jax.lax.dynamic_update_index_in_dim(u_all, u, j, 0)
+        return x1, y_new, integral, y_all, u_all
+
+    # A loop, not unrolled code: every consumer of an unrolled chain (the stacked
+    # samples, each S1 sum, the state) became its own fused loop that re-evaluated
+    # the chain up to its step, about 36 step evaluations per chunk of 8 for the
+    # stack alone. The loop writes each step's samples once; with XLA:CPU compiling
+    # whole loops (jaxsim.host) it costs no dispatch.
+    x1, y, integral, y_all, u_all = jax.lax.fori_loop(
+        0, length, one, (s.x1, s.y, s.integral, jnp.zeros_like(ud), jnp.zeros_like(ud)))
     # |y| <= bound is False for NaN; |u| < inf is False for NaN and ±inf.
     ok = (jnp.abs(y_all) <= sim.y_bound) & (jnp.abs(u_all) < jnp.inf)
     j_idx = jnp.arange(length, dtype=jnp.int32)[:, None]

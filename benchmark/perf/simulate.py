@@ -95,9 +95,10 @@ def _args(argv=None) -> argparse.Namespace:
     p.add_argument("--numba-max-lanes", type=int, default=4096,
                    help="largest lane count measured with numba; larger ones are extrapolated")
     p.add_argument("--no-numba", action="store_true", help="skip the numba baseline")
-    p.add_argument("--fuse-outputs", action="store_true",
-                   help="turn on XLA:CPU's multi-output fusion (jaxsim.host.use_host_devices("
-                        "fuse_outputs=True)), to measure what it brings")
+    p.add_argument("--no-compile-loops", action="store_true",
+                   help="leave XLA:CPU's default 1 kB limit for compiling a while loop whole "
+                        "(jaxsim.host.use_host_devices(compile_loops=False)), to measure what "
+                        "lifting it brings")
     p.add_argument("--latency-repeats", type=int, default=20, help="timed 16-lane calls for the latency table")
     p.add_argument("--sim-time", type=float, default=4000.0, help="simulation horizon in s (paper: 4000)")
     p.add_argument("--n-samples", type=int, default=40001, help="samples per response (paper: 40001)")
@@ -661,11 +662,10 @@ def main(argv=None) -> int:
     args = _args(argv)
     from jaxsim.host import use_host_devices
 
-    # One host device per core (children inherit the flags through the environment).
-    use_host_devices(fuse_outputs=args.fuse_outputs)
-    if args.child:
+    if args.child:  # XLA_FLAGS come from the parent, through the environment
         child_main(json.loads(args.child))
         return 0
+    use_host_devices(compile_loops=not args.no_compile_loops)  # one host device per core
     import jax
 
     jax.config.update("jax_enable_x64", True)

@@ -51,26 +51,23 @@ def test_explicit_flag_wins_and_other_flags_are_kept():
     res = _probe(5, flags="--xla_cpu_enable_fast_math=false --xla_force_host_platform_device_count=2")
     assert res["returned"] == 2 and res["devices"] == 2
     assert res["flags"].startswith("--xla_cpu_enable_fast_math=false")
-    # Whole-loop compilation is on by default, multi-output fusion is opt-in.
-    assert "xla_cpu_small_while_loop_byte_threshold=" in res["flags"]
-    assert "xla_cpu_use_multi_output_fusion" not in res["flags"]
+    # Whole-loop compilation is on by default.
+    assert "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=" in res["flags"]
 
 
 def test_backend_options_are_added_and_never_override(monkeypatch):
     monkeypatch.delenv("XLA_FLAGS", raising=False)
     monkeypatch.setattr("jax._src.xla_bridge.backends_are_initialized", lambda: False)
-    use_host_devices(3, fuse_outputs=True)
+    use_host_devices(3)
     assert os.environ["XLA_FLAGS"] == (
         "--xla_force_host_platform_device_count=3 --xla_backend_extra_options="
-        "xla_cpu_small_while_loop_byte_threshold=1000000000000000,xla_cpu_use_multi_output_fusion")
+        "xla_cpu_small_while_loop_byte_threshold=1000000000000000")
     # The caller's backend options stay, with their values; only missing ones are added.
-    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_extra_options=xla_cpu_optimize_for_size,"
-                                    "xla_cpu_small_while_loop_byte_threshold=5 --foo=1")
-    assert use_host_devices(4, fuse_outputs=True) == 4
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_extra_options=xla_cpu_optimize_for_size --foo=1")
+    assert use_host_devices(4) == 4
     assert os.environ["XLA_FLAGS"] == (
         "--foo=1 --xla_force_host_platform_device_count=4 --xla_backend_extra_options="
-        "xla_cpu_optimize_for_size,xla_cpu_small_while_loop_byte_threshold=5,"
-        "xla_cpu_use_multi_output_fusion")
+        "xla_cpu_optimize_for_size,xla_cpu_small_while_loop_byte_threshold=1000000000000000")
     # Nothing missing: XLA_FLAGS is left exactly as it was.
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2 "
                                     "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=7")
