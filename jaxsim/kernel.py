@@ -179,48 +179,39 @@ def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype) -> Lane
 def chunk_step(c: LaneCoeffs, s: LoopState, ud, sim: SimConfig):
     """Advance the loop over one chunk given its delayed inputs ``ud`` [length, lanes].
 
-    The steps run as a short loop over a small state (x1, y, ∫e), each writing its
-    y and u into the chunk's [length, lanes] samples. Validity is decided afterwards
-    for the whole chunk: a lane whose y or
-    u first fails at step j keeps the samples of step j-1 from then on, exactly as a
-    per-step check would, because no later value of a dead lane is ever used.
-    Returns the new state and the chunk's samples (the one step function of both the
-    scoring and the trajectory path).
+    The steps run as a short loop over a small state (x1, y, ∫e). Each step checks
+    validity and writes its samples into the chunk's [length, lanes] arrays: a lane
+    whose y or u first fails at step j keeps the samples of step j-1 from then on
+    (those from before the chunk if it failed at its first step, or earlier). The
+    plant and PID state of a dead lane run on unchecked: nothing reads them but its
+    own frozen samples. Returns the new state and the chunk's samples (the one step
+    function of both the scoring and the trajectory path).
     """
-    length = ud.shape[0]
+    dtype = s.y.dtype
+    r = jnp.asarray(sim.setpoint, dtype)
 
     def one(j, carry):
-        x1, y, integral, y_all, u_all = carry
-        x1, y_new, integral, u = step(c, x1, y, integral, y, ud[j], sim)
-        y_all = jax.lax.dynamic_update_index_in_dim(y_all, y_new, j, 0)
-        u_all = jax.lax.dynamic_update_index_in_dim(u_all, u, j, 0)
-        return x1, y_new, integral, y_all, u_all
+        x1, y, integral, alive, y_keep, u_keep, y_all, u_all = carry
+        x1, y, integral, u = step(c, x1, y, integral, y, ud[j], sim)
+        # |y| <= bound is False for NaN; |u| < inf is False for NaN and ±inf.
+        alive = alive & (jnp.abs(y) <= sim.y_bound) & (jnp.abs(u) < jnp.inf)
+        y_keep = jnp.where(alive, y, y_keep)
+        u_keep = jnp.where(alive, u, u_keep)
+        y_all = jax.lax.dynamic_update_index_in_dim(y_all, y_keep, j, 0)
+        u_all = jax.lax.dynamic_update_index_in_dim(u_all, u_keep, j, 0)
+        return x1, y, integral, alive, y_keep, u_keep, y_all, u_all
 
     # A loop, not unrolled code: every consumer of an unrolled chain (the stacked
     # samples, each S1 sum, the state) became its own fused loop that re-evaluated
     # the chain up to its step, about 36 step evaluations per chunk of 8 for the
     # stack alone. The loop writes each step's samples once; with XLA:CPU compiling
     # whole loops (jaxsim.host) it costs no dispatch.
-    x1, y, integral, y_all, u_all = jax.lax.fori_loop(
-        0, length, one, (s.x1, s.y, s.integral, jnp.zeros_like(ud), jnp.zeros_like(ud)))
-    # |y| <= bound is False for NaN; |u| < inf is False for NaN and ±inf.
-    ok = (jnp.abs(y_all) <= sim.y_bound) & (jnp.abs(u_all) < jnp.inf)
-    j_idx = jnp.arange(length, dtype=jnp.int32)[:, None]
-    first_bad = jnp.min(jnp.where(ok, length, j_idx), axis=0)
-    first_bad = jnp.where(s.alive, first_bad, 0)
-    alive = j_idx < first_bad
-
-    def frozen(series, before):
-        at_last = jnp.sum(jnp.where(j_idx == first_bad - 1, series, 0), axis=0)
-        return jnp.where(alive, series, jnp.where(first_bad > 0, at_last, before))
-
-    r = jnp.asarray(sim.setpoint, s.y.dtype)
-    y_eff = frozen(y_all, s.y)
-    samples = ChunkSamples(y_eff, r - y_eff, frozen(u_all, s.u))
-    # x1 and ∫e of a lane that died are never used again (its samples stay frozen),
-    # so they are not frozen themselves: one select less on the critical path.
-    state = LoopState(x1=x1, y=samples.y[-1], integral=integral, e=samples.e[-1],
-                      u=samples.u[-1], alive=first_bad == length)
+    x1, _, integral, alive, y_keep, u_keep, y_all, u_all = jax.lax.fori_loop(
+        0, ud.shape[0], one,
+        (s.x1, s.y, s.integral, s.alive, s.y, s.u, jnp.zeros_like(ud), jnp.zeros_like(ud)))
+    samples = ChunkSamples(y_all, r - y_all, u_all)
+    # The next chunk continues from the frozen y (the derivative term reads it).
+    state = LoopState(x1=x1, y=y_keep, integral=integral, e=r - y_keep, u=u_keep, alive=alive)
     return state, samples
 
 

@@ -63,7 +63,11 @@ def plants_from_columns(system, k, t, tau1, tau2, theta):
     errors: list[RowError] = []
     kind = np.array([str(s).strip().lower() for s in system], dtype=object)
     sopdt = kind == "sopdt"
-    values = {name: _parse_numbers(name, arr, n, errors) for name, arr in raw.items()}
+    values = {name: _parse_numbers(name, arr, n, errors, original)
+              for (name, arr), original in zip(raw.items(), (k, t, tau1, tau2, theta))}
+    non_numeric = {name: np.zeros(n, dtype=bool) for name in raw}
+    for e in errors:
+        non_numeric[e.column][e.row] = True
 
     def need(name: str, row: int, value: float, positive: bool) -> bool:
         if np.isnan(value) and (raw[name] is None or _is_blank(raw[name][row])):
@@ -80,21 +84,23 @@ def plants_from_columns(system, k, t, tau1, tau2, theta):
             return False
         return True
 
-    bad = np.zeros(n, dtype=bool)
-    non_numeric_rows = {(e.row, e.column) for e in errors}
-    for row in range(n):
-        if kind[row] not in SYSTEMS:
-            errors.append(RowError(row, "system", f"must be 'fopdt' or 'sopdt', got {system[row]!r}"))
-            bad[row] = True
-            continue
-        cols = [("k", True), ("theta", False)]
-        cols += [("tau1", True), ("tau2", True)] if sopdt[row] else [("t", True)]
-        for name, positive in cols:
-            if (row, name) in non_numeric_rows:
-                bad[row] = True
-                continue
-            if not need(name, row, values[name][row], positive):
-                bad[row] = True
+    known = np.isin(kind, list(SYSTEMS))
+    for row in np.flatnonzero(~known):
+        errors.append(RowError(int(row), "system", f"must be 'fopdt' or 'sopdt', got {system[row]!r}"))
+    bad = ~known
+    # Checked column by column; the messages (rare) row by row. Errors are sorted by
+    # row at the end, so each row lists its problems in the order k, theta, t/tau1, tau2.
+    for name, positive, applies in (("k", True, known), ("theta", False, known),
+                                    ("t", True, known & ~sopdt), ("tau1", True, known & sopdt),
+                                    ("tau2", True, known & sopdt)):
+        v = values[name]
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(v) & ((v > 0) if positive else (v >= 0))
+        bad = bad | (applies & non_numeric[name])
+        failing = applies & ~non_numeric[name] & ~ok
+        for row in np.flatnonzero(failing):
+            need(name, int(row), v[row], positive)
+        bad = bad | failing
     nan = np.full(n, np.nan)
     tau1_v = np.where(sopdt, values["tau1"], values["t"])
     tau2_v = np.where(sopdt, values["tau2"], 0.0)
@@ -119,11 +125,16 @@ def _is_blank(v) -> bool:
         return False
 
 
-def _parse_numbers(name: str, arr, n: int, errors: list[RowError]) -> np.ndarray:
-    """Object column -> float64; non-numeric entries are reported and become NaN."""
+def _parse_numbers(name: str, arr, n: int, errors: list[RowError], original=None) -> np.ndarray:
+    """Object column -> float64; non-numeric entries are reported and become NaN.
+
+    ``original``: the column as given; a numeric array is converted in one step.
+    """
     out = np.full(n, np.nan)
     if arr is None:
         return out
+    if isinstance(original, np.ndarray) and original.dtype.kind in "fiub":
+        return original.astype(np.float64).reshape(-1)
     for i, v in enumerate(arr):
         if _is_blank(v):
             continue
@@ -146,5 +157,5 @@ def gains_from_columns(kp, ki, kd, n: int, errors: list[RowError] | None = None)
         arr = np.asarray(v, dtype=object).reshape(-1) if v is not None else None
         if arr is not None and arr.shape[0] != n:
             raise ValueError(f"column {name!r} has {arr.shape[0]} values, expected {n}")
-        cols.append(_parse_numbers(name, arr, n, errs))
+        cols.append(_parse_numbers(name, arr, n, errs, v))
     return Gains(*cols)
