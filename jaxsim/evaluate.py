@@ -148,14 +148,33 @@ def _block_devices(lanes: int, n_dev: int) -> int:
     return max(1, min(n_dev, lanes // MIN_LANES_PER_DEVICE))
 
 
+# XLA:CPU options of the jitted simulation and stability kernels, per compilation
+# (so they hold for library users too; ignored elsewhere). 512-bit vectors where the CPU has them: lanes are the
+# minor axis of every array, so wider vectors are plain throughput (measured
+# +24 % at 4,096 lanes on an AVX-512 Xeon; LLVM keeps 256 bits on AVX2-only
+# CPUs). No YNNPACK fusions: from a few hundred lanes per device XLA hands the
+# chunk's sums to a library that runs them on its own thread pool, which made a
+# 512-lane block on one device 2x slower than with XLA's own loops.
+CPU_COMPILER_OPTIONS = {
+    "xla_cpu_prefer_vector_width": 512,
+    "xla_cpu_experimental_ynn_fusion_type": "",
+}
+
+
+def _compiler_options() -> dict:
+    return CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else {}
+
+
 def _lane_sharded(fn, n_dev: int):
     """``jax.jit`` of ``fn`` (lane-wise on pytrees of [lanes] arrays), with the lanes
     split over the first ``n_dev`` local devices when there are several."""
+    opts = _compiler_options()
     if n_dev == 1:
-        return jax.jit(fn)
+        return jax.jit(fn, compiler_options=opts)
     mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:n_dev]), ("lanes",))
     spec = jax.sharding.PartitionSpec("lanes")  # every leaf is [lanes]
-    return jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
+    return jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False),
+                   compiler_options=opts)
 
 
 @functools.lru_cache(maxsize=None)
@@ -167,23 +186,6 @@ def _runner(cfg: _sim.KernelConfig, n_dev: int, mode: str):
 
 _COMPILED: dict = {}
 _COMPILE_LOCK = threading.Lock()
-
-
-# XLA:CPU options for the kernels, per compilation (so they hold for library users
-# too; ignored elsewhere). 512-bit vectors where the CPU has them: lanes are the
-# minor axis of every array, so wider vectors are plain throughput (measured
-# +15-20 % at 4,096 lanes on an AVX-512 Xeon; LLVM keeps 256 bits on AVX2-only
-# CPUs). No YNNPACK fusions: at a few hundred lanes per device XLA hands the
-# chunk's sums to a library that runs them on its own thread pool, which made a
-# 512-lane block on one device 2.5x slower than with XLA's own loops.
-CPU_COMPILER_OPTIONS = {
-    "xla_cpu_prefer_vector_width": 512,
-    "xla_cpu_experimental_ynn_fusion_type": "",
-}
-
-
-def _compiler_options() -> dict:
-    return CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else {}
 
 
 def _executable(cfg: _sim.KernelConfig, n_dev: int, mode: str, coeffs: _sim.LaneCoeffs):
@@ -198,8 +200,7 @@ def _executable(cfg: _sim.KernelConfig, n_dev: int, mode: str, coeffs: _sim.Lane
         with _COMPILE_LOCK:
             exe = _COMPILED.get(key)
             if exe is None:
-                exe = _runner(cfg, n_dev, mode).lower(coeffs).compile(
-                    compiler_options=_compiler_options())
+                exe = _runner(cfg, n_dev, mode).lower(coeffs).compile()
                 _COMPILED[key] = exe
     return exe
 
@@ -241,20 +242,39 @@ def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, mode: str, 
                          f"EvalConfig.max_theta = {config.max_theta!r}")
     n_dev = len(_devices(config))
     dtype = config.jnp_dtype
-    for cfg, group in _kernel_configs(lag, config):
-        # Lanes sorted by delay: neighbouring lanes then read nearby rows of the
-        # time-major ring buffer, so one cache line serves several of them.
-        group = group[np.argsort(lag[group], kind="stable")]
-        for idx in _blocks(group, config.lane_buckets):
-            size = _bucket(len(idx), config.lane_buckets)
-            block_dev = _block_devices(size, n_dev)
-            size = -(-size // block_dev) * block_dev
-            coeffs = _sim.lane_coeffs(_padded(plants, idx, size), _padded(gains, idx, size),
-                                      config.sim, dtype)
-            out = _executable(cfg, block_dev, mode, coeffs)(coeffs)
-            yield idx, jax.tree.map(lambda a: np.asarray(a)[: len(idx)], out)
-            if on_block is not None:
-                on_block(len(idx))
+
+    def launched():
+        for cfg, group in _kernel_configs(lag, config):
+            # Lanes sorted by delay: neighbouring lanes then read nearby rows of the
+            # time-major ring buffer, so one cache line serves several of them.
+            group = group[np.argsort(lag[group], kind="stable")]
+            for idx in _blocks(group, config.lane_buckets):
+                size = _bucket(len(idx), config.lane_buckets)
+                block_dev = _block_devices(size, n_dev)
+                size = -(-size // block_dev) * block_dev
+                coeffs = _sim.lane_coeffs(_padded(plants, idx, size), _padded(gains, idx, size),
+                                          config.sim, dtype)
+                yield idx, _executable(cfg, block_dev, mode, coeffs)(coeffs)  # asynchronous
+
+    def done(idx, out):
+        res = jax.tree.map(lambda a: np.asarray(a)[: len(idx)], out)
+        if on_block is not None:
+            on_block(len(idx))
+        return idx, res
+
+    # The scoring path's outputs are O(lanes): the next block is launched before the
+    # current one is fetched, so the host's preparation overlaps the computation.
+    # Trajectory blocks are fetched one at a time (each holds [lanes, N] arrays).
+    pending = None
+    for idx, out in launched():
+        if mode != "score":
+            yield done(idx, out)
+            continue
+        if pending is not None:
+            yield done(*pending)
+        pending = idx, out
+    if pending is not None:
+        yield done(*pending)
 
 
 def _empty_metrics(n: int) -> _metrics.ResponseMetrics:
@@ -343,13 +363,16 @@ def stability_checks(plants: PlantBatch, gains: Gains, config: EvalConfig = Eval
     fields["has_crossover"] = np.zeros(n, bool)
     n_dev = len(_devices(config))
     dtype = config.jnp_dtype
+    launched = []
     for idx in _blocks(np.arange(n), config.lane_buckets):
         size = _bucket(len(idx), config.lane_buckets)
         block_dev = _block_devices(size, n_dev)
         size = -(-size // block_dev) * block_dev
         args = tuple(np.asarray(a, np.float64).astype(dtype)
                      for a in (*_padded(plants, idx, size), *_padded(gains, idx, size)))
-        r, marg = _stability_fn(config.n_grid, config.n_bisect, block_dev)(args)
+        # Every block is launched before any is fetched (the outputs are O(lanes)).
+        launched.append((idx, _stability_fn(config.n_grid, config.n_bisect, block_dev)(args)))
+    for idx, (r, marg) in launched:
         routh[idx] = np.asarray(r)[: len(idx)]
         for name in marg._fields:
             fields[name][idx] = np.asarray(getattr(marg, name))[: len(idx)]
