@@ -148,6 +148,25 @@ def _block_devices(lanes: int, n_dev: int) -> int:
     return max(1, min(n_dev, lanes // MIN_LANES_PER_DEVICE))
 
 
+# Lanes per device are padded to a power of two up to VECTOR_LANES and to a multiple
+# of it beyond: XLA:CPU's loops over lanes run VECTOR_LANES at a time (8 doubles per
+# 512-bit vector, 4 interleaved), and a remainder runs element by element. Measured
+# (score path, 2 devices): 80 lanes (40 per device) 12.9 ms and 96 lanes 15.5 ms,
+# against 10.9 ms for 128.
+VECTOR_LANES = 32
+
+
+def _block_shape(lanes: int, n_dev: int) -> tuple[int, int]:
+    """(devices, padded lane count) of a block of ``lanes`` lanes."""
+    block_dev = _block_devices(lanes, n_dev)
+    per_dev = -(-lanes // block_dev)
+    if per_dev <= VECTOR_LANES:
+        per_dev = 1 << (per_dev - 1).bit_length()
+    else:
+        per_dev = -(-per_dev // VECTOR_LANES) * VECTOR_LANES
+    return block_dev, per_dev * block_dev
+
+
 # XLA:CPU options of the jitted simulation and stability kernels, per compilation
 # (so they hold for library users too; ignored elsewhere). 512-bit vectors where the CPU has them: lanes are the
 # minor axis of every array, so wider vectors are plain throughput (measured
@@ -250,8 +269,7 @@ def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, mode: str, 
             group = group[np.argsort(lag[group], kind="stable")]
             for idx in _blocks(group, config.lane_buckets):
                 size = _bucket(len(idx), config.lane_buckets)
-                block_dev = _block_devices(size, n_dev)
-                size = -(-size // block_dev) * block_dev
+                block_dev, size = _block_shape(size, n_dev)
                 coeffs = _sim.lane_coeffs(_padded(plants, idx, size), _padded(gains, idx, size),
                                           config.sim, dtype)
                 yield idx, _executable(cfg, block_dev, mode, coeffs)(coeffs)  # asynchronous
@@ -366,8 +384,7 @@ def stability_checks(plants: PlantBatch, gains: Gains, config: EvalConfig = Eval
     launched = []
     for idx in _blocks(np.arange(n), config.lane_buckets):
         size = _bucket(len(idx), config.lane_buckets)
-        block_dev = _block_devices(size, n_dev)
-        size = -(-size // block_dev) * block_dev
+        block_dev, size = _block_shape(size, n_dev)
         args = tuple(np.asarray(a, np.float64).astype(dtype)
                      for a in (*_padded(plants, idx, size), *_padded(gains, idx, size)))
         # Every block is launched before any is fetched (the outputs are O(lanes)).
@@ -605,8 +622,7 @@ def warmup(config: EvalConfig = EvalConfig()) -> None:
     mode = _mode(config)
     dtype = config.jnp_dtype
     for count in config.lane_buckets:
-        block_dev = _block_devices(count, n_dev)
-        size = -(-count // block_dev) * block_dev
+        block_dev, size = _block_shape(count, n_dev)
         ones = np.ones(size)
         for lag in lags:
             theta = np.full(size, min(config.max_theta, lag * dt))

@@ -131,7 +131,10 @@ class MicroBatcher:
       evaluate_fn: called with the concatenated columns; returns a dict of arrays whose
         row-indexed entries are split back per job.
       max_lanes: most rows per coalesced call (one larger job still runs, alone).
-      max_wait_s: how long the oldest pending job may wait for others to join.
+      max_wait_s: how long the oldest pending job may wait for others to join. A
+        batch goes at once when its rows exactly fill a lane bucket larger than the
+        oldest job (e.g. five 16-row GRPO slices in the 80 bucket): more rows would
+        only spill into the next bucket.
       enabled: False runs every job on its own (batching disabled, for comparisons).
       lane_buckets: the compiled lane sizes, only for the batch-fill statistic.
     """
@@ -154,6 +157,7 @@ class MicroBatcher:
         self.max_wait_s = float(max_wait_s)
         self.enabled = bool(enabled)
         self.lane_buckets = tuple(lane_buckets)
+        self._full_sizes = frozenset(int(b) for b in self.lane_buckets)
         self._pending: collections.deque[_Job] = collections.deque()
         self._cond = threading.Condition()
         self._stopping = False
@@ -233,8 +237,9 @@ class MicroBatcher:
                     take += 1
                     lanes += job.n
                 blocked = take < len(self._pending)  # the next job does not fit
+                full = lanes > head.n and lanes in self._full_sizes
                 wait = head.enqueued + self.max_wait_s - now
-                if blocked or lanes >= self.max_lanes or wait <= 0 or self._stopping:
+                if blocked or full or lanes >= self.max_lanes or wait <= 0 or self._stopping:
                     return [self._pending.popleft() for _ in range(take)]
                 self._cond.wait(wait)
 

@@ -104,6 +104,27 @@ def test_concurrent_jobs_are_coalesced_and_each_gets_its_own_rows():
         b.stop(5)
 
 
+def test_a_batch_that_fills_a_bucket_goes_without_waiting():
+    fn = RecordingFn()
+    b = MicroBatcher(fn, max_lanes=4096, max_wait_s=30.0, lane_buckets=(16, 80, 256))
+    try:
+        t0 = time.monotonic()
+        handles = [b.submit(_job(16, 100 * i), 16) for i in range(5)]  # 5 x 16 = 80
+        for h in handles:
+            h.result(10)
+        assert time.monotonic() - t0 < 10  # not the 30 s wait
+        assert fn.sizes == [80]
+        # One job alone that equals a bucket still waits for company.
+        lone = b.submit(_job(16, 0), 16)
+        with pytest.raises(TimeoutError):
+            lone.result(0.3)
+        assert fn.sizes == [80]
+        b.submit(_job(64, 1000), 64)  # 16 + 64 = 80: both go at once
+        assert lone.result(10)["y"].shape == (16,) and fn.sizes == [80, 80]
+    finally:
+        b.stop(5)
+
+
 def test_max_lanes_bounds_a_coalesced_call():
     gate = threading.Event()
     fn = RecordingFn(gate=gate)
