@@ -259,17 +259,29 @@ def _initial(c: LaneCoeffs, cfg: KernelConfig, dtype):
                        zero, jnp.full(lanes, -1, jnp.int32))
     acc = _accumulate(acc, ChunkSamples(zero[None], r[None], u0[None]),
                       jnp.zeros((1, 1), jnp.int32), c, cfg)
-    # Ring buffer, time-major: u[i] lives in row (i - 1) mod B, so that every chunk
-    # (which starts at n0 = 1 + m*chunk) writes its controls as one aligned block of
-    # whole rows, exactly as they come out of the chunk step.
-    buf = jnp.zeros((cfg.buffer_len,) + lanes, dtype).at[cfg.buffer_len - 1].set(u0)
-    return state, acc, buf
+    return state, acc, delay_buffer(u0, cfg)
 
 
-def _read_delayed(buf, n0, c: LaneCoeffs, width: int, buffer_len: int):
+# The delay line: a ring buffer of the control history, time-major. u[i] lives in
+# row (i - 1) mod B, so a chunk (starting at n0 = 1 + m*chunk) writes its controls as
+# one aligned block of whole rows, exactly as they come out of the chunk step, and
+# one gather reads a chunk's delayed window. (A lane-major buffer, where each
+# window is one contiguous slice per lane, measured no faster in the kernel.)
+
+def delay_buffer(u0, cfg: KernelConfig):
+    """The buffer holding u[0] = ``u0`` [lanes]: [buffer_len, lanes]."""
+    return jnp.zeros((cfg.buffer_len,) + u0.shape, u0.dtype).at[cfg.buffer_len - 1].set(u0)
+
+
+def write_controls(buf, u, n0, cfg: KernelConfig):
+    """Store u [length, lanes], the controls of samples n0 .. n0+length-1."""
+    return jax.lax.dynamic_update_slice_in_dim(buf, u, jnp.mod(n0 - 1, cfg.buffer_len), axis=0)
+
+
+def read_delayed(buf, n0, c: LaneCoeffs, width: int, cfg: KernelConfig):
     """u[n0-1-L+j] for j = 0..width-1, per lane: [width, lanes] in one gather."""
     rows = (n0 - 2 - c.lag)[None, :] + jnp.arange(width, dtype=jnp.int32)[:, None]
-    return jnp.take_along_axis(buf, jnp.mod(rows, buffer_len), axis=0)
+    return jnp.take_along_axis(buf, jnp.mod(rows, cfg.buffer_len), axis=0)
 
 
 def _advance(c, state, acc, buf, block, n0, length: int, cfg: KernelConfig):
@@ -286,9 +298,8 @@ def _advance(c, state, acc, buf, block, n0, length: int, cfg: KernelConfig):
     state, samples = chunk_step(c, state, ud, cfg.sim)
     if acc is not None:
         acc = _accumulate(acc, samples, n, c, cfg)
-    slot = jnp.mod(n0 - 1, cfg.buffer_len)
-    buf = jax.lax.dynamic_update_slice_in_dim(buf, samples.u, slot, axis=0)
-    next_block = _read_delayed(buf, n0 + length, c, cfg.chunk + 1, cfg.buffer_len)
+    buf = write_controls(buf, samples.u, n0, cfg)
+    next_block = read_delayed(buf, n0 + length, c, cfg.chunk + 1, cfg)
     return state, acc, buf, next_block, samples
 
 
@@ -296,7 +307,7 @@ def _scan(c: LaneCoeffs, cfg: KernelConfig, dtype, record: bool, accumulate: boo
     state, acc, buf = _initial(c, cfg, dtype)
     if not accumulate:
         acc = None
-    block = _read_delayed(buf, jnp.int32(1), c, cfg.chunk + 1, cfg.buffer_len)
+    block = read_delayed(buf, jnp.int32(1), c, cfg.chunk + 1, cfg)
     n_steps = cfg.sim.n_samples - 1
     n_chunks, rem = divmod(n_steps, cfg.chunk)
 

@@ -256,17 +256,16 @@ def delay_line_floor(config):
     n_chunks = (config.sim.n_samples - 1) // chunk
 
     def line(c):
-        buf = jnp.zeros((cfg.buffer_len,) + c.k.shape, c.k.dtype).at[-1].set(c.kp)
-        block = K._read_delayed(buf, jnp.int32(1), c, chunk + 1, cfg.buffer_len)
+        buf = K.delay_buffer(c.kp, cfg)
+        block = K.read_delayed(buf, jnp.int32(1), c, chunk + 1, cfg)
 
-        def body(carry, m):
-            buf, block = carry
-            n0 = 1 + m * chunk
+        def body(carry, _):
+            buf, block, n0 = carry
             u = 0.5 * (block[:-1] + block[1:]) * c.w0
-            buf = jax.lax.dynamic_update_slice_in_dim(buf, u, jnp.mod(n0 - 1, cfg.buffer_len), 0)
-            return (buf, K._read_delayed(buf, n0 + chunk, c, chunk + 1, cfg.buffer_len)), None
+            buf = K.write_controls(buf, u, n0, cfg)
+            return (buf, K.read_delayed(buf, n0 + chunk, c, chunk + 1, cfg), n0 + chunk), None
 
-        (buf, block), _ = jax.lax.scan(body, (buf, block), jnp.arange(n_chunks, dtype=jnp.int32))
+        (buf, block, _), _ = jax.lax.scan(body, (buf, block, jnp.int32(1)), None, length=n_chunks)
         return block.sum(axis=0)
 
     n_dev = len(ev._devices(config))
@@ -281,9 +280,7 @@ def delay_line_floor(config):
         order = np.argsort(lag, kind="stable")  # as evaluate sorts lanes by delay
         out = []
         for idx in ev._blocks(order, config.lane_buckets):
-            size = ev._bucket(len(idx), config.lane_buckets)
-            block_dev = ev._block_devices(size, n_dev)
-            size = -(-size // block_dev) * block_dev
+            block_dev, size = ev._block_shape(ev._bucket(len(idx), config.lane_buckets), n_dev)
             c = K.lane_coeffs(ev._padded(plants, idx, size), ev._padded(gains, idx, size),
                               config.sim, config.jnp_dtype)
             out.append(np.asarray(jitted(block_dev)(c))[: len(idx)])
