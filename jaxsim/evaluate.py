@@ -168,10 +168,10 @@ def _block_shape(lanes: int, n_dev: int) -> tuple[int, int]:
 
 
 # XLA:CPU options of the jitted simulation and stability kernels, per compilation
-# (so they hold for library users too; ignored elsewhere). 512-bit vectors where the CPU has them: lanes are the
-# minor axis of every array, so wider vectors are plain throughput (measured
-# +24 % at 4,096 lanes on an AVX-512 Xeon; LLVM keeps 256 bits on AVX2-only
-# CPUs). No YNNPACK fusions: from a few hundred lanes per device XLA hands the
+# (so they hold for library users too; ignored elsewhere). 512-bit vectors where the
+# CPU has them: lanes are the minor axis of every array, so wider vectors are plain
+# throughput (measured +24 % at 4,096 lanes on an AVX-512 Xeon; LLVM keeps 256 bits
+# on AVX2-only CPUs). No YNNPACK fusions: from a few hundred lanes per device XLA hands the
 # chunk's sums to a library that runs them on its own thread pool, which made a
 # 512-lane block on one device 2x slower than with XLA's own loops.
 CPU_COMPILER_OPTIONS = {

@@ -12,8 +12,10 @@ under which XLA:CPU compiles a whole ``while`` loop into one function (1 kB by
 default). Above it, every fused loop of the body is a separate kernel that the
 runtime dispatches on each iteration, and the simulation's scan (one iteration per
 8 samples, a few dozen small fused loops each) spent most of its time dispatching.
-``compile_loops=True`` (the default) lifts the limit; see benchmark/perf for what
-it is worth. The kernels' own per-compilation options are in ``jaxsim.evaluate``
+``compile_loops=True`` (the default) lifts the limit: measured with
+``python -m benchmark.perf.simulate [--no-compile-loops]``, 12,582 against 4,362
+scored trajectories/s at 4,096 lanes and 4.4 against 14.7 ms per 16-lane call.
+The kernels' own per-compilation options are in ``jaxsim.evaluate``
 (``CPU_COMPILER_OPTIONS``).
 """
 

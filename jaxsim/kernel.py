@@ -29,16 +29,16 @@ quantities inside the scan (no [lanes, N] array), ``features_kernel`` also keeps
 (for the peak features), ``trajectory_kernel`` stacks y, u and e.
 
 What costs time on a CPU (measured, benchmark/perf/simulate.py): the delay line
-alone (the gather of each chunk's window and the block write; its ``delay`` rows)
-takes about a third of the scoring path. The rest is how XLA:CPU compiles the chunk
-step: without multi-output fusion each carried value becomes its own fused loop
-that re-evaluates the chunk's chain, and every such loop is a thunk dispatched per
-iteration. Chunks of 8 and blocks of a few hundred lanes per core (buffers
-cache-resident) are the best trade-off found; a time-major buffer beat a lane-major
-mirrored one by ~15 %, a skewed buffer (per-lane scatter on write, one dynamic slice
-on read) was slower, and carrying the chunk start in the scan state instead of
-scanning over chunk indices let the chain's loops vectorise (with not re-freezing
-the state of dead lanes: 4,484 -> 5,686 traj/s at 4,096 lanes).
+alone (the gather of each chunk's window and the block write; its ``delay`` rows) is
+about 40 % of the scoring path, the plant and PID loop and the S1 sums the rest. Two
+things about XLA:CPU decide the rest of the design. A scan runs fast only when XLA
+compiles the whole loop into one function (``jaxsim.host`` lifts the size limit for
+that); otherwise each fused loop of the body is dispatched on every iteration. And an
+unrolled chain of steps is re-evaluated by every fused loop that consumes it, so the
+chunk's steps are a loop that writes each sample once. Chunks of 8 and blocks of 128
+lanes per core (buffers in L2) are the best trade-off measured; a lane-major buffer
+(one contiguous slice per lane instead of a gather) and a skewed buffer (per-lane
+scatter on write) were no faster.
 """
 
 from __future__ import annotations
