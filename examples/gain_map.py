@@ -29,10 +29,11 @@ from __future__ import annotations
 
 import os
 
-# Before jax is imported: one host device per core (evaluate shards over them).
-if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count="
-                               f"{os.cpu_count() or 1}").strip()
+from jaxsim.host import use_host_devices
+
+# Before jax is imported: one host device per core (evaluate shards over them) and
+# whole loops compiled (see jaxsim.host).
+use_host_devices()
 os.environ.setdefault("JAX_ENABLE_X64", "1")
 
 import argparse

@@ -94,6 +94,9 @@ def _validate(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "data":
+        from jaxsim.host import use_host_devices
+
+        use_host_devices()  # before JAX starts: a host device per core, whole loops compiled
         from trainer.data import main as data_main
 
         return data_main(args)
