@@ -205,3 +205,28 @@ def test_unused_columns_may_be_nan_and_system_is_case_insensitive():
         [3.0, 3.0],
     )
     assert all(np.all(np.isfinite(g)) for g in a)
+
+
+def test_row_errors_list_each_rows_problems_in_column_order():
+    """plants_from_columns checks column by column but reports row by row: a row's
+    errors come in the order k, theta, then t (FOPDT) or tau1, tau2 (SOPDT), after the
+    non-numeric entries it found while parsing."""
+    from jaxsim.plants import plants_from_columns
+
+    nan = np.nan
+    plants, sopdt, errors = plants_from_columns(
+        system=["fopdt", "sopdt", "bogus", "sopdt", "fopdt"],
+        k=np.array([-1.0, 1.0, 1.0, 1.0, 1.0]),
+        t=np.array([0.0, nan, 1.0, nan, 10.0]),
+        tau1=[nan, "x", nan, -2.0, nan],
+        tau2=[nan, 0.0, nan, 1.0, nan],
+        theta=np.array([-3.0, 1.0, 1.0, nan, 2.0]))
+    got = [(e.row, e.column) for e in errors]
+    assert got == [(0, "k"), (0, "theta"), (0, "t"), (1, "tau1"), (1, "tau2"), (2, "system"),
+                   (3, "theta"), (3, "tau1")]
+    assert "not a number" in errors[3].message and "missing value" in errors[6].message
+    assert "must be > 0, got -1.0" in errors[0].message and "must be >= 0" in errors[1].message
+    # Bad rows are NaN; the good one is kept as given (FOPDT: tau1 = T, tau2 = 0).
+    assert np.isnan(plants.k[:4]).all()
+    assert (plants.k[4], plants.tau1[4], plants.tau2[4], plants.theta[4]) == (1.0, 10.0, 0.0, 2.0)
+    assert sopdt.tolist() == [False, True, False, True, False]
