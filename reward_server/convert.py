@@ -235,50 +235,52 @@ def score_request_from_columns(
         if code is None:
             raise ValueError(f"system[{i}] = {s!r}: must be 'fopdt' or 'sopdt'")
         types.append(code)
-    cols = [
-        _column(name, v, n).tolist()
-        for name, v in (
-            ("k", k),
-            ("t", t),
-            ("tau1", tau1),
-            ("tau2", tau2),
-            ("theta", theta),
-            ("kp", kp),
-            ("ki", ki),
-            ("kd", kd),
-        )
-    ]
-    k_, t_, tau1_, tau2_, theta_, kp_, ki_, kd_ = cols
-    prev = None if prev_iae is None else _column("prev_iae", prev_iae, n).tolist()
+    cols = {name: np.asarray(_column(name, v, n), dtype=np.float64)
+            for name, v in (("k", k), ("t", t), ("tau1", tau1), ("tau2", tau2),
+                            ("theta", theta), ("kp", kp), ("ki", ki), ("kd", kd))}
+    prev = None if prev_iae is None else np.asarray(_column("prev_iae", prev_iae, n), np.float64)
     comp = None if completion is None else list(np.asarray(completion, dtype=object))
     if comp is not None and len(comp) != n:
         raise ValueError(f"column 'completion' has {len(comp)} rows, expected {n}")
-    trunc = _column("truncated", truncated, n, bool).tolist()
+    trunc = np.asarray(_column("truncated", truncated, n, bool), dtype=bool)
     if group_id is not None and len(group_id) != n:
         raise ValueError(f"column 'group_id' has {len(group_id)} rows, expected {n}")
 
-    items = []
-    for i in range(n):
-        if types[i] == pb.PROCESS_TYPE_FOPDT:
-            process = pb.Process(type=types[i], k=k_[i], t=t_[i], theta=theta_[i])
-        else:
-            process = pb.Process(
-                type=types[i], k=k_[i], tau1=tau1_[i], tau2=tau2_[i], theta=theta_[i]
-            )
-        current = pb.Gains(kp=kp_[i], ki=ki_[i], kd=kd_[i])
-        item = pb.ScoreItem(process=process, current=current)
-        if prev is not None and not math.isnan(prev[i]):
-            item.prev_iae = prev[i]
-        if group_id is not None:
-            item.group_id = str(group_id[i])
-        text = None if comp is None else comp[i]
-        if not isinstance(text, str):  # jaxsim scores non-text rows from kp/ki/kd
-            item.gains.CopyFrom(current)
-        else:
-            item.completion.text = str(text)
-            item.completion.truncated = bool(trunc[i])
-        items.append(item)
-    return pb.ScoreRequest(items=items)
+    # Column-wise encoding (reward_server.wire), then one parse. Item i: its process
+    # (t for FOPDT rows, tau1/tau2 for SOPDT rows), the current gains, prev_iae when
+    # given and not NaN, the group id, and the completion, or the current gains as the
+    # candidate for a row without text (jaxsim scores those rows from kp/ki/kd).
+    codes = np.asarray(types, np.int64)
+    fopdt = codes == pb.PROCESS_TYPE_FOPDT
+    proc_cols = {**cols, "type": codes}
+    process = pb.Process.DESCRIPTOR
+    fopdt_proc = wire.scalar_rows(process, proc_cols, n, ["type", "k", "t", "theta"])
+    sopdt_proc = wire.scalar_rows(process, proc_cols, n, ["type", "k", "tau1", "tau2", "theta"])
+    gains = wire.scalar_rows(pb.Gains.DESCRIPTOR, {"kp": cols["kp"], "ki": cols["ki"],
+                                                   "kd": cols["kd"]}, n)
+    texts = [None] * n if comp is None else [c if isinstance(c, str) else None for c in comp]
+    has_text = np.array([c is not None for c in texts], dtype=bool).reshape(n)
+    columns = [
+        [f if is_f else s_ for f, s_, is_f in zip(
+            wire.row_bytes(wire.embedded(1, fopdt_proc)),
+            wire.row_bytes(wire.embedded(1, sopdt_proc)), fopdt.tolist())],
+        wire.row_bytes(wire.embedded(2, gains)),
+    ]
+    if prev is not None:
+        columns.append(wire.row_bytes(
+            wire.scalar_rows(pb.ScoreItem.DESCRIPTOR, {"prev_iae": prev}, n, ["prev_iae"]),
+            ~np.isnan(prev)))
+    if group_id is not None:
+        columns.append([wire.string_field(4, str(g)) for g in group_id])
+    candidate = wire.row_bytes(wire.embedded(6, gains), ~has_text)
+    if has_text.any():
+        done = b"\x10\x01"  # Completion.truncated = true
+        candidate = [c if t is None else
+                     wire.repeated(5, [wire.string_field(1, t) + (done if trunc[i] else b"")])
+                     for i, (c, t) in enumerate(zip(candidate, texts))]
+    columns.append(candidate)
+    return pb.ScoreRequest.FromString(
+        wire.repeated(1, [b"".join(parts) for parts in zip(*columns)]))
 
 
 def result_columns(
@@ -558,17 +560,11 @@ def score_response_from_columns(
         wire.scalar_rows(result, top, n, ["success", "safe", "status"]),
     ], axis=1)
     reasons = {f: wire.string_field(9, f) for f in set(failure)}
-    groups: dict[str, bytes] = {}
-    tails = []
-    for f, g in zip(failure, group_id):
-        g = str(g)
-        enc = groups.get(g)
-        if enc is None:
-            enc = groups[g] = wire.string_field(10, g)
-        tails.append(reasons[f] + enc)
+    groups = {g: wire.string_field(10, g) for g in set(map(str, group_id))}
+    bodies = [row + reasons[f] + groups[str(g)]
+              for row, f, g in zip(wire.row_bytes(fixed), failure, group_id)]
     rest = pb.ScoreResponse(reward_version=reward_version, sim=sim, criteria=criteria)
-    return pb.ScoreResponse.FromString(
-        wire.repeated_messages(1, fixed, tails) + rest.SerializeToString())
+    return pb.ScoreResponse.FromString(wire.repeated(1, bodies) + rest.SerializeToString())
 
 
 def simulate_response_from_columns(

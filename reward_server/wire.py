@@ -99,15 +99,29 @@ def string_field(number: int, text: str) -> bytes:
     return _tag(number, _LEN) + varint(len(data)) + data
 
 
-def repeated_messages(number: int, fixed: np.ndarray, tails: Sequence[bytes]) -> bytes:
-    """The repeated message field ``number``: item i's body is ``fixed[i]`` + ``tails[i]``."""
-    width = fixed.shape[1]
-    flat = fixed.tobytes()
+def row_bytes(table: np.ndarray, present: np.ndarray | None = None) -> list[bytes]:
+    """The rows of a [n, w] uint8 table as bytes objects (b"" where ``present`` is False)."""
+    n, w = table.shape
+    flat = np.ascontiguousarray(table).tobytes()
+    rows = [flat[i * w:(i + 1) * w] for i in range(n)]
+    if present is not None:
+        rows = [r if keep else b"" for r, keep in zip(rows, np.asarray(present, bool).tolist())]
+    return rows
+
+
+def repeated(number: int, bodies: Sequence[bytes]) -> bytes:
+    """The repeated length-delimited field ``number`` holding ``bodies`` in order.
+
+    (A loop joining per-row slices: measured faster than scattering the bytes of
+    ragged rows into place with NumPy index arrays.)
+    """
     tag = _tag(number, _LEN)
+    heads: dict[int, bytes] = {}
     out = []
-    for i, tail in enumerate(tails):
-        out.append(tag)
-        out.append(varint(width + len(tail)))
-        out.append(flat[i * width:(i + 1) * width])
-        out.append(tail)
+    for body in bodies:
+        head = heads.get(len(body))
+        if head is None:
+            head = heads[len(body)] = tag + varint(len(body))
+        out.append(head)
+        out.append(body)
     return b"".join(out)
