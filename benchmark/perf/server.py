@@ -356,7 +356,42 @@ def main(argv=None) -> int:
         f"p99 of one {args.clients * args.candidates}-candidate training step (batching on): "
         f"{on['step_p99']:.0f} ms  (target < 250 ms)"
     )
+    print()
+    print(_conversion_line(sweep_cols, jaxsim.evaluate(**sweep_cols, config=config), config))
     return 0
+
+
+def _conversion_line(cols: dict, out: dict, config) -> str:
+    """Where the wire overhead goes: the Python-side conversions of one sweep call."""
+    from reward_server import convert
+    from reward_server.proto import reward_pb2 as pb
+    from reward_server.service import parsed_gains
+
+    def best(fn, repeats=5):
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return 1e3 * min(times)
+
+    limits = convert.Limits(max_items=len(cols["k"]), max_theta=config.max_theta)
+    request = convert.score_request_from_columns(**cols)
+    decoded = convert.columns_from_score_request(request, limits)
+    gains = parsed_gains(decoded, out)
+    group = decoded["group_id"]
+    response = convert.score_response_from_columns(
+        out, gains, group, reward_version="v", sim=pb.SimSettings(), criteria=pb.CriteriaSettings())
+    steps = {
+        "client builds the request": lambda: convert.score_request_from_columns(**cols),
+        "server decodes it": lambda: convert.columns_from_score_request(request, limits),
+        "server builds the response": lambda: convert.score_response_from_columns(
+            out, gains, group, reward_version="v", sim=pb.SimSettings(),
+            criteria=pb.CriteriaSettings()),
+        "client decodes it": lambda: convert.result_columns(response.results),
+    }
+    parts = ", ".join(f"{name} {best(fn):.1f} ms" for name, fn in steps.items())
+    return f"conversions of one {len(cols['k'])}-item call (best of 5): {parts}"
 
 
 if __name__ == "__main__":
