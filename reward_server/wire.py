@@ -2,9 +2,12 @@
 
 A ScoreResponse for a 4,096-item sweep holds 4,096 ScoreResults with four
 sub-messages each; building them as Python message objects costs ~12 us per item,
-as much as a tenth of the whole evaluation. Every field of those messages except two
-strings is a scalar, so each item's bytes can be laid out column by column with
-NumPy and the response parsed back once (``FromString`` runs in C).
+as much as a tenth of the whole evaluation (a ScoreRequest ~4 us per item). Almost
+every field of those messages is a scalar, so the scalar fields of all rows are laid
+out column by column with NumPy (``scalar_rows``, ``embedded``), each row's body is
+joined from its slices and its few strings (``row_bytes``, ``string_field``), the
+bodies are framed as a repeated field (``repeated``), and the message is parsed back
+once (``FromString`` runs in C).
 
 Encoding choices, all valid protobuf wire format and decoding to the same field
 values as the message-object path: every scalar field is written, zeros included
