@@ -171,9 +171,9 @@ def _block_shape(lanes: int, n_dev: int) -> tuple[int, int]:
 # (so they hold for library users too; ignored elsewhere). 512-bit vectors where the
 # CPU has them: lanes are the minor axis of every array, so wider vectors are plain
 # throughput (measured +24 % at 4,096 lanes on an AVX-512 Xeon; LLVM keeps 256 bits
-# on AVX2-only CPUs). No YNNPACK fusions: from a few hundred lanes per device XLA hands the
-# chunk's sums to a library that runs them on its own thread pool, which made a
-# 512-lane block on one device 2x slower than with XLA's own loops.
+# on AVX2-only CPUs). No YNNPACK fusions: from a few hundred lanes per device XLA
+# hands the chunk's sums to a library that runs them on its own thread pool, which
+# made a 512-lane block on one device 2x slower than with XLA's own loops.
 CPU_COMPILER_OPTIONS = {
     "xla_cpu_prefer_vector_width": 512,
     "xla_cpu_experimental_ynn_fusion_type": "",
