@@ -57,9 +57,10 @@ def _backend_options(given: str | None, wanted: dict[str, str | None]) -> str | 
 def use_host_devices(devices: int | None = None, *, compile_loops: bool = True) -> int:
     """Ask XLA for ``devices`` host devices (default: one per core); returns the count.
 
-    ``compile_loops`` adds the backend option described in the module docstring. Settings already in ``XLA_FLAGS`` win: a device count there is
-    returned unchanged, and a backend option the caller set keeps its value (the
-    missing ones are added). Has no effect once JAX has initialised its backends
+    ``compile_loops`` adds the backend option described in the module docstring.
+    Settings already in ``XLA_FLAGS`` win: a device count there is returned
+    unchanged, and a backend option the caller set keeps its value (the missing ones
+    are added). Has no effect once JAX has initialised its backends
     (reported as a warning), because XLA reads the flags only then.
     """
     flags = os.environ.get("XLA_FLAGS", "")
