@@ -280,19 +280,13 @@ def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, mode: str, 
             on_block(len(idx))
         return idx, res
 
-    # The scoring path's outputs are O(lanes): the next block is launched before the
-    # current one is fetched, so the host's preparation overlaps the computation.
-    # Trajectory blocks are fetched one at a time (each holds [lanes, N] arrays).
-    pending = None
-    for idx, out in launched():
-        if mode != "score":
-            yield done(idx, out)
-            continue
-        if pending is not None:
-            yield done(*pending)
-        pending = idx, out
-    if pending is not None:
-        yield done(*pending)
+    # The scoring path's outputs are O(lanes): every block is launched before any is
+    # fetched, so the host's preparation overlaps the computation (as in
+    # stability_checks). Trajectory blocks are fetched one at a time (each holds
+    # [lanes, N] arrays).
+    blocks = list(launched()) if mode == "score" else launched()
+    for idx, out in blocks:
+        yield done(idx, out)
 
 
 def _empty_metrics(n: int) -> _metrics.ResponseMetrics:
@@ -571,7 +565,7 @@ def _numbers(name: str, values, n: int, errors: list[RowError]) -> np.ndarray:
     arr = np.asarray(values, dtype=object).reshape(-1)
     if arr.shape[0] != n:
         raise ValueError(f"column {name!r} has {arr.shape[0]} values, expected {n}")
-    return _parse_numbers(name, arr, n, errors)
+    return _parse_numbers(name, values, n, errors)
 
 
 def _bucketed(fn, tree, n: int, buckets: Sequence[int]):

@@ -450,9 +450,7 @@ def bucket_of(lanes: int, n_dev: int) -> str:
 
     ev = sys.modules["jaxsim.evaluate"]
     buckets = jaxsim.EvalConfig().lane_buckets
-    size = next((b for b in buckets if lanes <= b), buckets[-1])
-    block_dev = ev._block_devices(size, n_dev)
-    size = -(-size // block_dev) * block_dev
+    _, size = ev._block_shape(ev._bucket(lanes, buckets), n_dev)
     blocks = -(-lanes // buckets[-1]) if lanes > buckets[-1] else 1
     return f"{size}" if blocks == 1 else f"{blocks}x{size}"
 
