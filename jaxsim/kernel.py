@@ -19,8 +19,8 @@ scan advances ``chunk`` steps per iteration, with chunk <= max(L, 1): every dela
 sample a chunk needs was written by an earlier chunk, so one gather reads them all
 and one contiguous slice writes the chunk's controls back into a ring buffer (the
 scan state; ``buffer_len`` > L, a multiple of ``chunk``). Inside the chunk a short
-loop runs the steps with precomputed coefficients (dt/τ, Kd/dt); validity and the
-S1 sums are then taken once per chunk over its samples. Lanes are
+loop runs the steps with precomputed coefficients (dt/τ, Kd/dt) and checks validity
+at each step; the S1 sums are then taken once per chunk over its samples. Lanes are
 partitioned by chunk class and delay bucket by the caller (see ``evaluate``), so a
 new delay rarely means a new compile.
 

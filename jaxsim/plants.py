@@ -55,34 +55,27 @@ def plants_from_columns(system, k, t, tau1, tau2, theta):
     """
     system = np.asarray(system, dtype=object).reshape(-1)
     n = system.shape[0]
+    given = {"k": k, "t": t, "tau1": tau1, "tau2": tau2, "theta": theta}
     raw = {name: np.asarray(v, dtype=object).reshape(-1) if v is not None else None
-           for name, v in (("k", k), ("t", t), ("tau1", tau1), ("tau2", tau2), ("theta", theta))}
+           for name, v in given.items()}
     for name, arr in raw.items():
         if arr is not None and arr.shape[0] != n:
             raise ValueError(f"column {name!r} has {arr.shape[0]} values, expected {n} (the length of 'system')")
     errors: list[RowError] = []
     kind = np.array([str(s).strip().lower() for s in system], dtype=object)
     sopdt = kind == "sopdt"
-    values = {name: _parse_numbers(name, arr, n, errors, original)
-              for (name, arr), original in zip(raw.items(), (k, t, tau1, tau2, theta))}
+    values = {name: _parse_numbers(name, v, n, errors) for name, v in given.items()}
     non_numeric = {name: np.zeros(n, dtype=bool) for name in raw}
     for e in errors:
         non_numeric[e.column][e.row] = True
 
-    def need(name: str, row: int, value: float, positive: bool) -> bool:
+    def problem(name: str, row: int, value: float, positive: bool) -> str:
+        """Why a value that failed the column check is bad."""
         if np.isnan(value) and (raw[name] is None or _is_blank(raw[name][row])):
-            errors.append(RowError(row, name, "missing value"))
-            return False
+            return "missing value"
         if not np.isfinite(value):
-            errors.append(RowError(row, name, f"must be finite, got {float(value)!r}"))
-            return False
-        if positive and not value > 0:
-            errors.append(RowError(row, name, f"must be > 0, got {float(value)!r}"))
-            return False
-        if not positive and value < 0:
-            errors.append(RowError(row, name, f"must be >= 0, got {float(value)!r}"))
-            return False
-        return True
+            return f"must be finite, got {float(value)!r}"
+        return f"must be {'>' if positive else '>='} 0, got {float(value)!r}"
 
     known = np.isin(kind, list(SYSTEMS))
     for row in np.flatnonzero(~known):
@@ -99,7 +92,7 @@ def plants_from_columns(system, k, t, tau1, tau2, theta):
         bad = bad | (applies & non_numeric[name])
         failing = applies & ~non_numeric[name] & ~ok
         for row in np.flatnonzero(failing):
-            need(name, int(row), v[row], positive)
+            errors.append(RowError(int(row), name, problem(name, int(row), v[row], positive)))
         bad = bad | failing
     nan = np.full(n, np.nan)
     tau1_v = np.where(sopdt, values["tau1"], values["t"])
@@ -125,17 +118,15 @@ def _is_blank(v) -> bool:
         return False
 
 
-def _parse_numbers(name: str, arr, n: int, errors: list[RowError], original=None) -> np.ndarray:
-    """Object column -> float64; non-numeric entries are reported and become NaN.
-
-    ``original``: the column as given; a numeric array is converted in one step.
-    """
+def _parse_numbers(name: str, values, n: int, errors: list[RowError]) -> np.ndarray:
+    """A column as given (length n) -> float64; non-numeric entries are reported and
+    become NaN. A numeric array is converted in one step, anything else entry by entry."""
     out = np.full(n, np.nan)
-    if arr is None:
+    if values is None:
         return out
-    if isinstance(original, np.ndarray) and original.dtype.kind in "fiub":
-        return original.astype(np.float64).reshape(-1)
-    for i, v in enumerate(arr):
+    if isinstance(values, np.ndarray) and values.dtype.kind in "fiub":
+        return values.astype(np.float64).reshape(-1)
+    for i, v in enumerate(np.asarray(values, dtype=object).reshape(-1)):
         if _is_blank(v):
             continue
         try:
@@ -157,5 +148,5 @@ def gains_from_columns(kp, ki, kd, n: int, errors: list[RowError] | None = None)
         arr = np.asarray(v, dtype=object).reshape(-1) if v is not None else None
         if arr is not None and arr.shape[0] != n:
             raise ValueError(f"column {name!r} has {arr.shape[0]} values, expected {n}")
-        cols.append(_parse_numbers(name, arr, n, errs, v))
+        cols.append(_parse_numbers(name, v, n, errs))
     return Gains(*cols)

@@ -136,7 +136,8 @@ class MicroBatcher:
         oldest job (e.g. five 16-row GRPO slices in the 80 bucket): more rows would
         only spill into the next bucket.
       enabled: False runs every job on its own (batching disabled, for comparisons).
-      lane_buckets: the compiled lane sizes, only for the batch-fill statistic.
+      lane_buckets: the compiled lane sizes (the full-bucket rule above and the
+        batch-fill statistic).
     """
 
     def __init__(
@@ -157,7 +158,6 @@ class MicroBatcher:
         self.max_wait_s = float(max_wait_s)
         self.enabled = bool(enabled)
         self.lane_buckets = tuple(lane_buckets)
-        self._full_sizes = frozenset(int(b) for b in self.lane_buckets)
         self._pending: collections.deque[_Job] = collections.deque()
         self._cond = threading.Condition()
         self._stopping = False
@@ -237,7 +237,7 @@ class MicroBatcher:
                     take += 1
                     lanes += job.n
                 blocked = take < len(self._pending)  # the next job does not fit
-                full = lanes > head.n and lanes in self._full_sizes
+                full = lanes > head.n and lanes in self.lane_buckets
                 wait = head.enqueued + self.max_wait_s - now
                 if blocked or full or lanes >= self.max_lanes or wait <= 0 or self._stopping:
                     return [self._pending.popleft() for _ in range(take)]

@@ -363,7 +363,10 @@ class RewardClient(_ClientBase):
           RewardVersionError: the server's reward version is not the expected one.
           ValueError: ``trajectories=True`` (use :meth:`simulate`) or ragged columns.
         """
-        request, inputs = self._score_request(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion, trajectories, truncated, group_id)
+        request, inputs = self._score_request(
+            system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion, trajectories,
+            truncated, group_id,
+        )
         return self._score_output(self.score_request(request, timeout), inputs)
 
     def simulate(
@@ -504,7 +507,10 @@ class AsyncRewardClient(_ClientBase):
         timeout=None,
     ) -> dict[str, np.ndarray]:
         """Awaitable :meth:`RewardClient.score`."""
-        request, inputs = self._score_request(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion, trajectories, truncated, group_id)
+        request, inputs = self._score_request(
+            system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae, completion, trajectories,
+            truncated, group_id,
+        )
         return self._score_output(await self.score_request(request, timeout), inputs)
 
     async def simulate(

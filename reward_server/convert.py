@@ -261,7 +261,7 @@ def score_request_from_columns(
     texts = [None] * n if comp is None else [c if isinstance(c, str) else None for c in comp]
     has_text = np.array([c is not None for c in texts], dtype=bool).reshape(n)
     columns = [
-        [f if is_f else s_ for f, s_, is_f in zip(
+        [f if is_fopdt else s for f, s, is_fopdt in zip(
             wire.row_bytes(wire.embedded(1, fopdt_proc)),
             wire.row_bytes(wire.embedded(1, sopdt_proc)), fopdt.tolist())],
         wire.row_bytes(wire.embedded(2, gains)),
@@ -274,9 +274,9 @@ def score_request_from_columns(
         columns.append([wire.string_field(4, str(g)) for g in group_id])
     candidate = wire.row_bytes(wire.embedded(6, gains), ~has_text)
     if has_text.any():
-        done = b"\x10\x01"  # Completion.truncated = true
+        cut = b"\x10\x01"  # Completion.truncated = true
         candidate = [c if t is None else
-                     wire.repeated(5, [wire.string_field(1, t) + (done if trunc[i] else b"")])
+                     wire.repeated(5, [wire.string_field(1, t) + (cut if trunc[i] else b"")])
                      for i, (c, t) in enumerate(zip(candidate, texts))]
     columns.append(candidate)
     return pb.ScoreRequest.FromString(

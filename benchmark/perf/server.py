@@ -376,18 +376,22 @@ def _conversion_line(cols: dict, out: dict, config) -> str:
         return 1e3 * min(times)
 
     limits = convert.Limits(max_items=len(cols["k"]), max_theta=config.max_theta)
-    request = convert.score_request_from_columns(**cols)
+
+    def build_request():
+        return convert.score_request_from_columns(**cols)
+
+    def build_response():
+        return convert.score_response_from_columns(
+            out, parsed_gains(decoded, out), decoded["group_id"], reward_version="v",
+            sim=pb.SimSettings(), criteria=pb.CriteriaSettings())
+
+    request = build_request()
     decoded = convert.columns_from_score_request(request, limits)
-    gains = parsed_gains(decoded, out)
-    group = decoded["group_id"]
-    response = convert.score_response_from_columns(
-        out, gains, group, reward_version="v", sim=pb.SimSettings(), criteria=pb.CriteriaSettings())
+    response = build_response()
     steps = {
-        "client builds the request": lambda: convert.score_request_from_columns(**cols),
+        "client builds the request": build_request,
         "server decodes it": lambda: convert.columns_from_score_request(request, limits),
-        "server builds the response": lambda: convert.score_response_from_columns(
-            out, gains, group, reward_version="v", sim=pb.SimSettings(),
-            criteria=pb.CriteriaSettings()),
+        "server builds the response": build_response,
         "client decodes it": lambda: convert.result_columns(response.results),
     }
     parts = ", ".join(f"{name} {best(fn):.1f} ms" for name, fn in steps.items())
