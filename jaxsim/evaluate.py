@@ -268,25 +268,31 @@ def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, mode: str, 
             # time-major ring buffer, so one cache line serves several of them.
             group = group[np.argsort(lag[group], kind="stable")]
             for idx in _blocks(group, config.lane_buckets):
-                size = _bucket(len(idx), config.lane_buckets)
-                block_dev, size = _block_shape(size, n_dev)
+                block_dev, size = _block_shape(_bucket(len(idx), config.lane_buckets), n_dev)
                 coeffs = _sim.lane_coeffs(_padded(plants, idx, size), _padded(gains, idx, size),
                                           config.sim, dtype)
                 yield idx, _executable(cfg, block_dev, mode, coeffs)(coeffs)  # asynchronous
 
-    def done(idx, out):
-        res = jax.tree.map(lambda a: np.asarray(a)[: len(idx)], out)
+    # Trajectory blocks are fetched as soon as they are launched (each holds
+    # [lanes, N] arrays); scoring blocks one behind.
+    for idx, out in (_one_behind(launched()) if mode == "score" else launched()):
+        res = jax.tree.map(lambda a, m=len(idx): np.asarray(a)[:m], out)
         if on_block is not None:
             on_block(len(idx))
-        return idx, res
+        yield idx, res
 
-    # The scoring path's outputs are O(lanes): every block is launched before any is
-    # fetched, so the host's preparation overlaps the computation (as in
-    # stability_checks). Trajectory blocks are fetched one at a time (each holds
-    # [lanes, N] arrays).
-    blocks = list(launched()) if mode == "score" else launched()
-    for idx, out in blocks:
-        yield done(idx, out)
+
+def _one_behind(launched):
+    """The items of ``launched`` (asynchronously dispatched blocks), each handed out
+    only once the next one has been launched: the host prepares block i+1 while the
+    devices compute block i, and at most two blocks are in flight."""
+    pending = None
+    for item in launched:
+        if pending is not None:
+            yield pending
+        pending = item
+    if pending is not None:
+        yield pending
 
 
 def _empty_metrics(n: int) -> _metrics.ResponseMetrics:
@@ -375,15 +381,15 @@ def stability_checks(plants: PlantBatch, gains: Gains, config: EvalConfig = Eval
     fields["has_crossover"] = np.zeros(n, bool)
     n_dev = len(_devices(config))
     dtype = config.jnp_dtype
-    launched = []
-    for idx in _blocks(np.arange(n), config.lane_buckets):
-        size = _bucket(len(idx), config.lane_buckets)
-        block_dev, size = _block_shape(size, n_dev)
-        args = tuple(np.asarray(a, np.float64).astype(dtype)
-                     for a in (*_padded(plants, idx, size), *_padded(gains, idx, size)))
-        # Every block is launched before any is fetched (the outputs are O(lanes)).
-        launched.append((idx, _stability_fn(config.n_grid, config.n_bisect, block_dev)(args)))
-    for idx, (r, marg) in launched:
+
+    def launched():
+        for idx in _blocks(np.arange(n), config.lane_buckets):
+            block_dev, size = _block_shape(_bucket(len(idx), config.lane_buckets), n_dev)
+            args = tuple(np.asarray(a, np.float64).astype(dtype)
+                         for a in (*_padded(plants, idx, size), *_padded(gains, idx, size)))
+            yield idx, _stability_fn(config.n_grid, config.n_bisect, block_dev)(args)
+
+    for idx, (r, marg) in _one_behind(launched()):
         routh[idx] = np.asarray(r)[: len(idx)]
         for name in marg._fields:
             fields[name][idx] = np.asarray(getattr(marg, name))[: len(idx)]
