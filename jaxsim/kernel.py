@@ -30,7 +30,7 @@ quantities inside the scan (no [lanes, N] array), ``features_kernel`` also keeps
 
 What costs time on a CPU (measured, benchmark/perf/simulate.py): the delay line
 alone (the gather of each chunk's window and the block write; its ``delay`` rows) is
-about 40 % of the scoring path, the plant and PID loop and the S1 sums the rest. Two
+about 40-50 % of the scoring path, the plant and PID loop and the S1 sums the rest. Two
 things about XLA:CPU decide the rest of the design. A scan runs fast only when XLA
 compiles the whole loop into one function (``jaxsim.host`` lifts the size limit for
 that); otherwise each fused loop of the body is dispatched on every iteration. And an
