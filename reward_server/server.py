@@ -155,11 +155,8 @@ class RewardServer:
         if self._stopped.is_set():
             self._warm_done.set()
             return
-        self.servicer.ready.set()
-        for name in ("", service.SERVICE_NAME):
-            self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
-        self._serving.set()
-        self._warm_done.set()
+        # Logged before serving is announced: serve() prints the address line the
+        # launcher parses once _serving is set, and nothing may interleave with it.
         log.info(
             "warm-up compiled lane buckets %s in %.1f s (%s, %d samples over %g s)",
             list(self.cfg.lane_buckets),
@@ -168,6 +165,11 @@ class RewardServer:
             self.cfg.n_samples,
             self.cfg.sim_time,
         )
+        self.servicer.ready.set()
+        for name in ("", service.SERVICE_NAME):
+            self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        self._serving.set()
+        self._warm_done.set()
 
     def wait_until_serving(self, timeout: float | None = None) -> bool:
         """Block until health is SERVING; raise if the warm-up failed."""
@@ -249,7 +251,10 @@ def serve(address: str, cfg: ServerConfig) -> int:
                 server.stop(0).wait(5)
                 return 1
         if not stop.is_set():
-            print(f"listening on {server.address}", flush=True)
+            # One write: under PYTHONUNBUFFERED print() writes the text and the newline
+            # separately, and a log line on the shared pipe could land in between.
+            sys.stdout.write(f"listening on {server.address}\n")
+            sys.stdout.flush()
         stop.wait()
         log.info(
             "signal received: draining in-flight calls (grace %.1f s)", cfg.grace_s

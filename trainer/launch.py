@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import os
 import queue
+import re
 import shlex
 import signal
 import socket
@@ -170,6 +171,10 @@ class Services:
         self.procs.clear()
 
 
+# The whole line, so that a line another writer garbled is never taken for an address.
+_LISTENING = re.compile(r"listening on (\S+:\d+)")
+
+
 def wait_for_reward_server(proc: subprocess.Popen, timeout_s: float, log_path: Path) -> str:
     """Reads the server's stdout until ``listening on HOST:PORT``; copies it to ``log_path``."""
     lines: queue.Queue = queue.Queue()
@@ -191,8 +196,9 @@ def wait_for_reward_server(proc: subprocess.Popen, timeout_s: float, log_path: P
             continue
         if line is None:
             raise RuntimeError(f"reward server exited with code {proc.wait()} before serving; see {log_path}")
-        if line.startswith("listening on "):
-            return line.split("listening on ", 1)[1].strip()
+        announced = _LISTENING.fullmatch(line.strip())
+        if announced:
+            return announced.group(1)
     raise TimeoutError(f"reward server not serving after {timeout_s:.0f} s; see {log_path}")
 
 

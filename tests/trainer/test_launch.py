@@ -61,12 +61,36 @@ def test_services_wait_for_health_and_tear_down(tmp_path):
 
     services = Services()
     try:
+        # Unbuffered, as CI runs it: print() would then write text and newline separately.
         proc = services.start("reward_server", [sys.executable, "-m", "reward_server", "serve", "--address",
                                                 "127.0.0.1:0", "--sim-time", "400", "--n-samples", "4001",
-                                                "--lane-buckets", "16"], {"JAX_PLATFORMS": "cpu"}, tmp_path)
+                                                "--lane-buckets", "16"],
+                              {"JAX_PLATFORMS": "cpu", "PYTHONUNBUFFERED": "1"}, tmp_path)
         address = wait_for_reward_server(proc, 600.0, tmp_path / "reward_server.log")
         assert RewardClient(address, timeout=30.0).health() == "SERVING"
     finally:
         services.stop_all(grace_s=20.0)
     assert proc.poll() is not None and not services.procs
-    assert "listening on" in (tmp_path / "reward_server.log").read_text()
+    lines = (tmp_path / "reward_server.log").read_text().splitlines()
+    announced = [i for i, line in enumerate(lines) if line.startswith("listening on ")]
+    warmed = [i for i, line in enumerate(lines) if "warm-up compiled lane buckets" in line]
+    # The warm-up line is logged before serving is announced, so it can never split the address line.
+    assert len(announced) == 1 and lines[announced[0]] == f"listening on {address}"
+    assert len(warmed) == 1 and warmed[0] < announced[0]
+
+
+def test_address_line_must_be_whole(tmp_path):
+    """A line another writer ran into is skipped; the next whole announcement is taken."""
+    import subprocess
+    import sys
+
+    from trainer.launch import wait_for_reward_server
+
+    script = ("print('listening on 127.0.0.1:330612026-12-14 23:04:40,172 INFO warm-up done'); "
+              "print('listening on 127.0.0.1:33061')")
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        assert wait_for_reward_server(proc, 30.0, tmp_path / "log") == "127.0.0.1:33061"
+    finally:
+        proc.wait(10)
+    assert (tmp_path / "log").read_text().count("listening on") == 2
