@@ -30,7 +30,11 @@ quantities inside the scan (no [lanes, N] array), ``features_kernel`` also keeps
 
 What costs time on a CPU (measured, benchmark/perf/simulate.py): the delay line
 alone (the gather of each chunk's window and the block write; its ``delay`` rows) is
-about 40-50 % of the scoring path, the plant and PID loop and the S1 sums the rest. Two
+about 40-50 % of the scoring path. Taking parts out of the kernel one at a time (4,096
+lanes) put the S1 sums at about 35 % (the crossing count alone about 12 %) and the
+plant and PID loop at about 25 % (half of that the validity checks). Keeping the sums
+per row of the chunk, keeping indices and counts in floating point, and judging
+validity once per chunk after the loop were each no faster or slower. Two
 things about XLA:CPU decide the rest of the design. A scan runs fast only when XLA
 compiles the whole loop into one function (``jaxsim.host`` lifts the size limit for
 that); otherwise each fused loop of the body is dispatched on every iteration. And an
