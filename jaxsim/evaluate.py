@@ -173,10 +173,14 @@ def _block_shape(lanes: int, n_dev: int) -> tuple[int, int]:
 # throughput (measured +24 % at 4,096 lanes on an AVX-512 Xeon; LLVM keeps 256 bits
 # on AVX2-only CPUs). No YNNPACK fusions: from a few hundred lanes per device XLA
 # hands the chunk's sums to a library that runs them on its own thread pool, which
-# made a 512-lane block on one device 2x slower than with XLA's own loops.
+# made a 512-lane block on one device 2x slower than with XLA's own loops. Copy
+# insertion by region analysis: it proves more of the loop state's buffers can be
+# updated in place, so fewer are copied on every iteration (measured 5-8 % on the
+# scoring path at 4,096 lanes; results identical).
 CPU_COMPILER_OPTIONS = {
     "xla_cpu_prefer_vector_width": 512,
     "xla_cpu_experimental_ynn_fusion_type": "",
+    "xla_cpu_copy_insertion_use_region_analysis": True,
 }
 
 

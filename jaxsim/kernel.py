@@ -69,11 +69,13 @@ class KernelConfig:
     sim: SimConfig
     criteria: Criteria
     chunk: int  # steps per scan iteration, <= max(L, 1) of every lane
-    buffer_len: int  # ring buffer length, > max L, multiple of chunk
+    buffer_len: int  # ring buffer length, > max L, a power of two, multiple of chunk
 
     def __post_init__(self) -> None:
         if self.chunk < 1 or self.buffer_len % self.chunk:
             raise ValueError(f"buffer_len {self.buffer_len} must be a multiple of chunk {self.chunk}")
+        if self.buffer_len & (self.buffer_len - 1):
+            raise ValueError(f"buffer_len {self.buffer_len} must be a power of two (see buffer_length)")
 
 
 class LaneCoeffs(NamedTuple):
@@ -285,7 +287,10 @@ def write_controls(buf, u, n0, cfg: KernelConfig):
 def read_delayed(buf, n0, c: LaneCoeffs, width: int, cfg: KernelConfig):
     """u[n0-1-L+j] for j = 0..width-1, per lane: [width, lanes] in one gather."""
     rows = (n0 - 2 - c.lag)[None, :] + jnp.arange(width, dtype=jnp.int32)[:, None]
-    return jnp.take_along_axis(buf, jnp.mod(rows, cfg.buffer_len), axis=0)
+    # buffer_len is a power of two, so the mask is the modulo (negative rows too) and
+    # every row is in bounds: the gather needs no bounds handling (a few % faster).
+    rows = jnp.bitwise_and(rows, cfg.buffer_len - 1)
+    return jnp.take_along_axis(buf, rows, axis=0, mode="promise_in_bounds")
 
 
 def _advance(c, state, acc, buf, block, n0, length: int, cfg: KernelConfig):

@@ -166,6 +166,21 @@ def test_buffer_size_does_not_change_results():
         np.testing.assert_array_equal(getattr(fixed, name), getattr(fitted, name))
 
 
+def test_kernel_config_needs_a_power_of_two_buffer():
+    from jaxsim.kernel import KernelConfig, buffer_length
+
+    crit = jaxsim.EvalConfig().criteria
+    for max_lag in (0, 7, 31, 32, 33, 500, 2000):
+        n = buffer_length(max_lag, 8)
+        assert n > max_lag and n & (n - 1) == 0
+        KernelConfig(SIM, crit, chunk=8, buffer_len=n)
+    # The read masks row indices with buffer_len - 1: any other length must be refused.
+    with pytest.raises(ValueError, match="buffer_len 48 must be a power of two"):
+        KernelConfig(SIM, crit, chunk=8, buffer_len=48)
+    with pytest.raises(ValueError, match="multiple of chunk"):
+        KernelConfig(SIM, crit, chunk=8, buffer_len=4)
+
+
 @pytest.mark.skipif(jax.local_device_count() < 2, reason="needs 2 host devices (conftest)")
 def test_sharded_equals_single_device(mixed):
     cols = _chunk8_lanes()
