@@ -175,7 +175,7 @@ def _block_shape(lanes: int, n_dev: int) -> tuple[int, int]:
 # hands the chunk's sums to a library that runs them on its own thread pool, which
 # made a 512-lane block on one device 2x slower than with XLA's own loops. Copy
 # insertion by region analysis: it proves more of the loop state's buffers can be
-# updated in place, so fewer are copied on every iteration (measured 5-8 % on the
+# updated in place, so fewer are copied on every iteration (measured 3-10 % on the
 # scoring path at 4,096 lanes; results identical).
 CPU_COMPILER_OPTIONS = {
     "xla_cpu_prefer_vector_width": 512,
