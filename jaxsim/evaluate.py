@@ -32,7 +32,8 @@ from . import kernel as _sim
 from . import stability as _stability
 from . import tuning as _tuning
 from .config import Criteria, SimConfig
-from .plants import Gains, PlantBatch, RowError, _parse_numbers, gains_from_columns, plants_from_columns
+from .plants import (Gains, PlantBatch, RowError, _parse_numbers, column_values, gains_from_columns,
+                     plants_from_columns)
 
 REWARD_VERSION = "pidtune-reward-v1"
 
@@ -572,10 +573,7 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
 def _numbers(name: str, values, n: int, errors: list[RowError]) -> np.ndarray:
     if values is None:
         return np.full(n, np.nan)
-    arr = np.asarray(values, dtype=object).reshape(-1)
-    if arr.shape[0] != n:
-        raise ValueError(f"column {name!r} has {arr.shape[0]} values, expected {n}")
-    return _parse_numbers(name, values, n, errors)
+    return _parse_numbers(name, column_values(name, values, n), n, errors)
 
 
 def _bucketed(fn, tree, n: int, buckets: Sequence[int]):

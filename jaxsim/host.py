@@ -45,12 +45,12 @@ def _flag(flags: str, name: str) -> str | None:
     return None
 
 
-def _backend_options(given: str | None, wanted: dict[str, str | None]) -> str | None:
+def _backend_options(given: str | None, wanted: dict[str, str]) -> str | None:
     """``given`` (comma-separated key[=value]) plus the ``wanted`` keys it lacks, or
     None when nothing is missing. A key the caller set keeps the caller's value."""
     items = [i for i in (given or "").split(",") if i]
     present = {i.split("=", 1)[0] for i in items}
-    missing = [k if v is None else f"{k}={v}" for k, v in wanted.items() if k not in present]
+    missing = [f"{k}={v}" for k, v in wanted.items() if k not in present]
     return ",".join(items + missing) if missing else None
 
 
@@ -68,7 +68,7 @@ def use_host_devices(devices: int | None = None, *, compile_loops: bool = True) 
     n = int(given) if given is not None else (int(devices) if devices is not None else cpu_cores())
     if n < 1:
         raise ValueError(f"devices must be >= 1, got {devices!r}")
-    wanted: dict[str, str | None] = {}
+    wanted: dict[str, str] = {}
     if compile_loops:
         wanted[_LOOPS] = _ANY_LOOP
     old_extra = _flag(flags, _EXTRA)

@@ -56,15 +56,12 @@ def plants_from_columns(system, k, t, tau1, tau2, theta):
     system = np.asarray(system, dtype=object).reshape(-1)
     n = system.shape[0]
     given = {"k": k, "t": t, "tau1": tau1, "tau2": tau2, "theta": theta}
-    raw = {name: np.asarray(v, dtype=object).reshape(-1) if v is not None else None
+    raw = {name: column_values(name, v, n, " (the length of 'system')") if v is not None else None
            for name, v in given.items()}
-    for name, arr in raw.items():
-        if arr is not None and arr.shape[0] != n:
-            raise ValueError(f"column {name!r} has {arr.shape[0]} values, expected {n} (the length of 'system')")
     errors: list[RowError] = []
     kind = np.array([str(s).strip().lower() for s in system], dtype=object)
     sopdt = kind == "sopdt"
-    values = {name: _parse_numbers(name, v, n, errors) for name, v in given.items()}
+    values = {name: _parse_numbers(name, arr, n, errors) for name, arr in raw.items()}
     non_numeric = {name: np.zeros(n, dtype=bool) for name in raw}
     for e in errors:
         non_numeric[e.column][e.row] = True
@@ -118,15 +115,27 @@ def _is_blank(v) -> bool:
         return False
 
 
-def _parse_numbers(name: str, values, n: int, errors: list[RowError]) -> np.ndarray:
-    """A column as given (length n) -> float64; non-numeric entries are reported and
-    become NaN. A numeric array is converted in one step, anything else entry by entry."""
-    out = np.full(n, np.nan)
-    if values is None:
-        return out
+def column_values(name: str, values, n: int, expected: str = "") -> np.ndarray:
+    """One input column as a 1-D array of ``n`` entries: a numeric array as it is (no
+    copy), anything else as objects. A wrong length is a ValueError naming the column."""
     if isinstance(values, np.ndarray) and values.dtype.kind in "fiub":
-        return values.astype(np.float64).reshape(-1)
-    for i, v in enumerate(np.asarray(values, dtype=object).reshape(-1)):
+        arr = values.reshape(-1)
+    else:
+        arr = np.asarray(values, dtype=object).reshape(-1)
+    if arr.shape[0] != n:
+        raise ValueError(f"column {name!r} has {arr.shape[0]} values, expected {n}{expected}")
+    return arr
+
+
+def _parse_numbers(name: str, arr: np.ndarray | None, n: int, errors: list[RowError]) -> np.ndarray:
+    """A column from ``column_values`` (or None) -> float64; non-numeric entries are
+    reported and become NaN. A numeric array is converted in one step, objects one by one."""
+    out = np.full(n, np.nan)
+    if arr is None:
+        return out
+    if arr.dtype.kind in "fiub":
+        return arr.astype(np.float64)
+    for i, v in enumerate(arr):
         if _is_blank(v):
             continue
         try:
@@ -145,8 +154,6 @@ def gains_from_columns(kp, ki, kd, n: int, errors: list[RowError] | None = None)
     errs: list[RowError] = [] if errors is None else errors
     cols = []
     for name, v in (("kp", kp), ("ki", ki), ("kd", kd)):
-        arr = np.asarray(v, dtype=object).reshape(-1) if v is not None else None
-        if arr is not None and arr.shape[0] != n:
-            raise ValueError(f"column {name!r} has {arr.shape[0]} values, expected {n}")
-        cols.append(_parse_numbers(name, v, n, errs))
+        arr = column_values(name, v, n) if v is not None else None
+        cols.append(_parse_numbers(name, arr, n, errs))
     return Gains(*cols)

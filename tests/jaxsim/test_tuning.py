@@ -230,3 +230,21 @@ def test_row_errors_list_each_rows_problems_in_column_order():
     assert np.isnan(plants.k[:4]).all()
     assert (plants.k[4], plants.tau1[4], plants.tau2[4], plants.theta[4]) == (1.0, 10.0, 0.0, 2.0)
     assert sopdt.tolist() == [False, True, False, True, False]
+
+
+def test_a_column_of_the_wrong_length_is_refused_by_name():
+    """Lists and numeric arrays alike: the message names the column and both lengths."""
+    import jaxsim
+    from jaxsim.plants import gains_from_columns, plants_from_columns
+
+    one = dict(system=["fopdt", "fopdt"], k=[1.0, 1.0], t=np.array([10.0, 10.0]), tau1=None,
+               tau2=None, theta=[1.0, 1.0])
+    with pytest.raises(ValueError, match=r"column 't' has 3 values, expected 2 \(the length of 'system'\)"):
+        plants_from_columns(**{**one, "t": np.array([10.0, 10.0, 10.0])})
+    with pytest.raises(ValueError, match=r"column 'k' has 1 values, expected 2 \(the length"):
+        plants_from_columns(**{**one, "k": [1.0]})
+    with pytest.raises(ValueError, match=r"^column 'ki' has 1 values, expected 2$"):
+        gains_from_columns([1.0, 1.0], np.array([0.1]), [0.0, 0.0], 2)
+    cols = dict(one, kp=[1.0, 1.0], ki=[0.1, 0.1], kd=[0.0, 0.0])
+    with pytest.raises(ValueError, match=r"^column 'prev_iae' has 3 values, expected 2$"):
+        jaxsim.evaluate(**cols, prev_iae=np.ones(3))
