@@ -377,28 +377,40 @@ def _stability_fn(n_grid: int, n_bisect: int, n_dev: int):
     return _lane_sharded(fn, n_dev)
 
 
-def stability_checks(plants: PlantBatch, gains: Gains, config: EvalConfig = EvalConfig()):
-    """Routh verdict and exact-delay margins per lane, padded to the lane buckets and
-    split over the local devices like the simulation blocks."""
-    n = plants.k.shape[0]
+def _launch_stability(plants: PlantBatch, gains: Gains, config: EvalConfig):
+    """Dispatch the stability blocks (asynchronously): a list of (idx, device results).
+
+    Every block is launched at once (its results are a few numbers per lane), so a
+    caller can queue the simulation behind it and collect both afterwards: the
+    devices then run one after the other with no host work in between.
+    """
+    n_dev = len(_devices(config))
+    dtype = config.jnp_dtype
+    launched = []
+    for idx in _blocks(np.arange(plants.k.shape[0]), config.lane_buckets):
+        block_dev, size = _block_shape(_bucket(len(idx), config.lane_buckets), n_dev)
+        args = tuple(np.asarray(a, np.float64).astype(dtype)
+                     for a in (*_padded(plants, idx, size), *_padded(gains, idx, size)))
+        launched.append((idx, _stability_fn(config.n_grid, config.n_bisect, block_dev)(args)))
+    return launched
+
+
+def _collect_stability(launched, n: int):
+    """NumPy (routh, Margins) of n lanes from :func:`_launch_stability`'s blocks."""
     routh = np.zeros(n, bool)
     fields = {name: np.full(n, np.nan) for name in _stability.Margins._fields}
     fields["has_crossover"] = np.zeros(n, bool)
-    n_dev = len(_devices(config))
-    dtype = config.jnp_dtype
-
-    def launched():
-        for idx in _blocks(np.arange(n), config.lane_buckets):
-            block_dev, size = _block_shape(_bucket(len(idx), config.lane_buckets), n_dev)
-            args = tuple(np.asarray(a, np.float64).astype(dtype)
-                         for a in (*_padded(plants, idx, size), *_padded(gains, idx, size)))
-            yield idx, _stability_fn(config.n_grid, config.n_bisect, block_dev)(args)
-
-    for idx, (r, marg) in _one_behind(launched()):
+    for idx, (r, marg) in launched:
         routh[idx] = np.asarray(r)[: len(idx)]
         for name in marg._fields:
             fields[name][idx] = np.asarray(getattr(marg, name))[: len(idx)]
     return routh, _stability.Margins(**fields)
+
+
+def stability_checks(plants: PlantBatch, gains: Gains, config: EvalConfig = EvalConfig()):
+    """Routh verdict and exact-delay margins per lane, padded to the lane buckets and
+    split over the local devices like the simulation blocks."""
+    return _collect_stability(_launch_stability(plants, gains, config), plants.k.shape[0])
 
 
 # --------------------------------------------------------------------------- evaluate
@@ -491,13 +503,15 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
     sim_rows = np.flatnonzero(good & parsed)
     m = _empty_metrics(n)
     sub = lambda tup, rows: type(tup)(*(np.asarray(a)[rows] for a in tup))
-    if len(sim_rows):
-        _scatter(m, sim_rows, simulate_metrics(sub(plants, sim_rows), sub(cand, sim_rows),
-                                               config, on_block=progress))
     routh = np.zeros(n, bool)
     marg = _stability.Margins(*(np.full(n, np.nan) for _ in range(5)), np.zeros(n, bool))
     if len(sim_rows):
-        r_sub, m_sub = stability_checks(sub(plants, sim_rows), sub(cand, sim_rows), config)
+        # Stability first, asynchronously: the simulation blocks queue behind it and
+        # the host prepares them meanwhile.
+        stab = _launch_stability(sub(plants, sim_rows), sub(cand, sim_rows), config)
+        _scatter(m, sim_rows, simulate_metrics(sub(plants, sim_rows), sub(cand, sim_rows),
+                                               config, on_block=progress))
+        r_sub, m_sub = _collect_stability(stab, len(sim_rows))
         routh[sim_rows] = r_sub
         for name in marg._fields:
             getattr(marg, name)[sim_rows] = getattr(m_sub, name)

@@ -198,24 +198,25 @@ def chunk_step(c: LaneCoeffs, s: LoopState, ud, sim: SimConfig):
     r = jnp.asarray(sim.setpoint, dtype)
 
     def one(j, carry):
-        x1, y, integral, alive, y_keep, u_keep, y_all, u_all = carry
-        x1, y, integral, u = step(c, x1, y, integral, y, ud[j], sim)
+        x1, integral, alive, y_keep, u_keep, y_all, u_all = carry
+        # y_keep is y while the lane is valid; a dead lane's state is never read.
+        x1, y, integral, u = step(c, x1, y_keep, integral, y_keep, ud[j], sim)
         # |y| <= bound is False for NaN; |u| < inf is False for NaN and ±inf.
         alive = alive & (jnp.abs(y) <= sim.y_bound) & (jnp.abs(u) < jnp.inf)
         y_keep = jnp.where(alive, y, y_keep)
         u_keep = jnp.where(alive, u, u_keep)
         y_all = jax.lax.dynamic_update_index_in_dim(y_all, y_keep, j, 0)
         u_all = jax.lax.dynamic_update_index_in_dim(u_all, u_keep, j, 0)
-        return x1, y, integral, alive, y_keep, u_keep, y_all, u_all
+        return x1, integral, alive, y_keep, u_keep, y_all, u_all
 
     # A loop, not unrolled code: every consumer of an unrolled chain (the stacked
     # samples, each S1 sum, the state) became its own fused loop that re-evaluated
     # the chain up to its step, about 36 step evaluations per chunk of 8 for the
     # stack alone. The loop writes each step's samples once; with XLA:CPU compiling
     # whole loops (jaxsim.host) it costs no dispatch.
-    x1, _, integral, alive, y_keep, u_keep, y_all, u_all = jax.lax.fori_loop(
+    x1, integral, alive, y_keep, u_keep, y_all, u_all = jax.lax.fori_loop(
         0, ud.shape[0], one,
-        (s.x1, s.y, s.integral, s.alive, s.y, s.u, jnp.zeros_like(ud), jnp.zeros_like(ud)))
+        (s.x1, s.integral, s.alive, s.y, s.u, jnp.zeros_like(ud), jnp.zeros_like(ud)))
     samples = ChunkSamples(y_all, r - y_all, u_all)
     # The next chunk continues from the frozen y (the derivative term reads it).
     state = LoopState(x1=x1, y=y_keep, integral=integral, e=r - y_keep, u=u_keep, alive=alive)
