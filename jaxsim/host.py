@@ -13,8 +13,8 @@ default). Above it, every fused loop of the body is a separate kernel that the
 runtime dispatches on each iteration, and the simulation's scan (one iteration per
 8 samples, a few dozen small fused loops each) spent most of its time dispatching.
 ``compile_loops=True`` (the default) lifts the limit: measured with
-``python -m benchmark.perf.simulate [--no-compile-loops]``, 13,142 against 4,726
-scored trajectories/s at 4,096 lanes and 3.8 against 14.4 ms per 16-lane call.
+``python -m benchmark.perf.simulate [--no-compile-loops]``, 14,574 against 4,691
+scored trajectories/s at 4,096 lanes and 3.7 against 13.1 ms per 16-lane call.
 The kernels' own per-compilation options are in ``jaxsim.evaluate``
 (``CPU_COMPILER_OPTIONS``).
 """

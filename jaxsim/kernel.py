@@ -30,7 +30,10 @@ quantities inside the scan (no [lanes, N] array), ``features_kernel`` also keeps
 
 What costs time on a CPU (measured, benchmark/perf/simulate.py): the delay line
 alone (the gather of each chunk's window and the block write; its ``delay`` rows) is
-a third to a half of the scoring path, depending on the run. Taking parts out of the
+a third to a half of the scoring path, depending on the run: XLA:CPU emits the gather
+as scalar loads (its target options ask LLVM for no vector gathers on AVX-512 CPUs,
+and with the ISA capped at AVX2 LLVM scalarises them too), about five instructions
+per element, and each step of the chunk loop as nine fused loops over the lanes. Taking parts out of the
 kernel one at a time (4,096 lanes) put the S1 sums at about 35 % (the crossing count
 alone about 12 %) and the plant and PID loop at about 25 % (half of that the validity
 checks). Keeping the sums per row of the chunk, keeping indices and counts in floating
