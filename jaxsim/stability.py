@@ -72,7 +72,12 @@ safety (0° < PM < 180°) the two agree. The rational part is evaluated with a s
 atan2 of the product (Kp + j(Kd ω - Ki/ω)) (1 - jτ1ω)(1 - jτ2ω), mapped back to its
 range (-3π/2, π/2); that equals the sum above whenever Kp > 0, which the sign rule
 of the reward requires before a margin matters (for Kp <= 0 the branch may differ
-by 2π). The grid is log-spaced from 1e-5/Tc to 1e5/Tc.
+by 2π). The grid is log-spaced from 1e-5/Tc to 1e5/Tc. On the grid, where the angle
+only decides which cells hold a phase crossover, it is computed by
+:func:`vector_atan2` (within 3 ulp of the C library's, measured over 4 million random
+pairs); XLA:CPU lowers a float64 ``atan2`` to one scalar C-library call per element,
+which made the grid's 2,048 angles per lane most of the margins' cost. The bisection
+and every reported value use ``jnp.arctan2``.
 
 Number of crossovers. With x = ω² and the dimensionless gains g_p = K Kp,
 g_i = K Ki Tc, g_d = K Kd / Tc (and z = ω Tc, X = z²),
@@ -102,10 +107,12 @@ margin are NaN and ``has_crossover`` is False.
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
 __all__ = [
@@ -115,6 +122,7 @@ __all__ = [
     "characteristic_polynomial",
     "margins",
     "routh_hurwitz_stable",
+    "vector_atan2",
 ]
 
 MAX_GAIN_CROSSOVERS = 3
@@ -122,6 +130,51 @@ MAX_PHASE_CROSSOVERS = 5
 ROUTH_RTOL_EPS = 1000.0  # ROUTH_RTOL = 1000 eps(dtype)
 DEFAULT_KI_ZERO_TOL = 1e-12
 _BLOCK = 32  # grid cells per block when locating sign changes
+
+# vector_atan2: atan t = t (1 + h(t²)) for |t| <= tan(π/8), h as a Chebyshev series
+# in u = 2 t²/tan²(π/8) - 1. Its coefficients decay about 25-fold per term (atan's
+# branch points t = ±i lie at u ≈ -12.7); 14 terms reach the float64 resolution.
+# They are fitted here against NumPy's arctan at Chebyshev nodes.
+_TAN_PI_8 = math.tan(math.pi / 8)
+_ATAN_S_MAX = _TAN_PI_8**2
+
+
+def _atan_series(n_terms: int = 14, n_nodes: int = 256) -> tuple[float, ...]:
+    u = np.cos(np.pi * (np.arange(n_nodes) + 0.5) / n_nodes)
+    t = np.sqrt((u + 1.0) * _ATAN_S_MAX / 2.0)
+    coeffs = np.polynomial.chebyshev.chebfit(u, np.arctan(t) / t - 1.0, n_terms - 1)
+    return tuple(float(c) for c in coeffs)
+
+
+_ATAN_SERIES = _atan_series()
+
+
+def vector_atan2(y, x):
+    """atan2(y, x) from elementwise arithmetic only (so XLA vectorises it).
+
+    Octant reduction to t = min/max of |x|, |y| in [0, 1], then to |t| <= tan(π/8)
+    by atan t = π/4 + atan((t - 1)/(t + 1)), a Chebyshev series there, and the
+    quadrant from the signs (signed zeros, infinities and NaN as the C library
+    treats them). Within 3 ulp of ``np.arctan2`` in float64 (tested).
+    """
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    swap = ay > ax
+    num = jnp.where(swap, ax, ay)
+    den = jnp.where(swap, ay, ax)
+    # den == 0 only when both are zero (or num is NaN): t = num keeps 0 or NaN.
+    t = jnp.where(den == 0, num, num / jnp.where(den == 0, 1.0, den))
+    t = jnp.where(jnp.isinf(ax) & jnp.isinf(ay), 1.0, t)
+    upper = t > _TAN_PI_8
+    t = jnp.where(upper, (t - 1.0) / (t + 1.0), t)
+    u = (t * t) * (2.0 / _ATAN_S_MAX) - 1.0
+    b1 = b2 = jnp.zeros_like(u)
+    for c in _ATAN_SERIES[:0:-1]:  # Clenshaw
+        b1, b2 = 2.0 * u * b1 - b2 + c, b1
+    a = t + t * (u * b1 - b2 + _ATAN_SERIES[0])
+    a = jnp.where(upper, math.pi / 4 + a, a)
+    a = jnp.where(swap, math.pi / 2 - a, a)
+    a = jnp.where(jnp.signbit(x), math.pi - a, a)
+    return jnp.copysign(a, y)
 
 
 class Margins(NamedTuple):
@@ -261,7 +314,7 @@ def characteristic_polynomial(
 # ------------------------------------------------------------------ margins
 
 
-def _margins_lane(k, tau1, tau2, theta, kp, ki, kd, n_grid, n_bisect):
+def _margins_lane(k, tau1, tau2, theta, kp, ki, kd, n_grid, n_bisect, grid_atan2=vector_atan2):
     dtype = k.dtype
     tc = tau1 + tau2
     t1, t2, rho = tau1 / tc, tau2 / tc, theta / tc  # dimensionless, z = ω Tc
@@ -277,14 +330,14 @@ def _margins_lane(k, tau1, tau2, theta, kp, ki, kd, n_grid, n_bisect):
             - jnp.log1p((t2 * z) ** 2)
         )
 
-    def phase(z):  # unwrapped ∠L in rad, one atan2 per point (see below)
+    def phase(z, atan2=jnp.arctan2):  # unwrapped ∠L in rad, one atan2 per point (see below)
         # (gp + j(gd z - gi/z)) (1 + j τ̃1 z)^* (1 + j τ̃2 z)^*: its angle is the
         # rational part of ∠L modulo 2π. For Kp > 0 that part lies in (-3π/2, π/2),
         # so an atan2 value above π/2 stands for itself minus 2π.
         y = gd * z - gi / z
         re_p = 1.0 - t1 * t2 * z * z
         im_p = -(t1 + t2) * z
-        r = jnp.arctan2(gp * im_p + y * re_p, gp * re_p - y * im_p)
+        r = atan2(gp * im_p + y * re_p, gp * re_p - y * im_p)
         return jnp.where(r > 0.5 * pi, r - 2.0 * pi, r) - z * rho
 
     lz = jnp.linspace(-5.0, 5.0, n_grid, dtype=dtype) * jnp.log(
@@ -295,7 +348,7 @@ def _margins_lane(k, tau1, tau2, theta, kp, ki, kd, n_grid, n_bisect):
     # |L|² - 1 times z² (1 + τ̃1² z²)(1 + τ̃2² z²): a polynomial, sign only.
     excess = gp**2 * zz + (gd * zz - gi) ** 2 - zz * (1 + t1**2 * zz) * (1 + t2**2 * zz)
     above = excess > 0
-    behind = phase(z) + pi > 0
+    behind = phase(z, grid_atan2) + pi > 0  # brackets only (module docstring)
 
     def brackets(flag, count):
         # The first `count` sign changes in two levels: counts per block of

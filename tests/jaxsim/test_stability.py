@@ -495,3 +495,55 @@ def test_margins_argument_checks():
     jax.block_until_ready(
         S.margins(1.0, 10.0, 0.0, 1.0, 1.0, 0.1, 0.0, n_grid=64, n_bisect=8)
     )
+
+
+# ------------------------------------------------------------ vector_atan2
+
+
+def _ulps(got, ref):
+    got, ref = np.asarray(got), np.asarray(ref)
+    return np.abs(got.astype(np.float64) - ref) / np.spacing(np.abs(ref).astype(got.dtype))
+
+
+def test_vector_atan2_within_3_ulp_of_the_c_library():
+    rng = np.random.default_rng(11)
+    n = 1 << 20
+    y = rng.standard_normal(n) * 10.0 ** rng.uniform(-150, 150, n)
+    x = rng.standard_normal(n) * 10.0 ** rng.uniform(-150, 150, n)
+    # Ratios near the reduction points tan(pi/8) and 1, where errors would show.
+    y[:4096] = x[:4096] * np.tan(np.pi / 8) * (1 + rng.uniform(-1e-6, 1e-6, 4096))
+    y[4096:8192] = x[4096:8192] * (1 + rng.uniform(-1e-6, 1e-6, 4096))
+    got = np.asarray(jax.jit(S.vector_atan2)(y, x))
+    assert _ulps(got, np.arctan2(y, x)).max() <= 3
+    # float32 with every ratio inside its normal range (XLA:CPU flushes subnormals).
+    y32, x32 = (np.float32(a / np.abs(a) * 10.0 ** rng.uniform(-15, 15, n)) for a in (y, x))
+    got32 = np.asarray(jax.jit(S.vector_atan2)(y32, x32))
+    assert got32.dtype == np.float32
+    ref32 = np.arctan2(y32.astype(np.float64), x32.astype(np.float64)).astype(np.float32)
+    assert _ulps(got32, ref32.astype(np.float64)).max() <= 3
+
+
+def test_vector_atan2_special_values_as_the_c_library():
+    # (No subnormals: XLA:CPU flushes them to zero.)
+    v = np.array([0.0, -0.0, 1e-300, -1e-300, 1.0, -2.5, 1e300, np.inf, -np.inf, np.nan])
+    y, x = (a.ravel() for a in np.meshgrid(v, v))
+    got = np.asarray(jax.jit(S.vector_atan2)(y, x))
+    ref = np.arctan2(y, x)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(ref))
+    ok = ~np.isnan(ref)
+    assert _ulps(got[ok], ref[ok]).max() <= 1
+    np.testing.assert_array_equal(np.signbit(got[ok]), np.signbit(ref[ok]))  # signed zeros
+
+
+def test_margins_with_vector_atan2_grid_equal_the_exact_grid():
+    # The vectorised angle only chooses the phase-crossover cells; with the C
+    # library's atan2 on the grid every margin must come out the same.
+    rng = np.random.default_rng(12)
+    lanes = tuple(np.asarray(a) for a in _random_lanes(rng, 512))
+    exact = jax.jit(lambda *a: S._lanes(
+        lambda *lane: S._margins_lane(*lane, n_grid=2048, n_bisect=64,
+                                      grid_atan2=jax.numpy.arctan2), a))(*lanes)
+    fast = S.margins(*lanes)
+    for f in S.Margins._fields:
+        np.testing.assert_array_equal(np.asarray(getattr(fast, f)), np.asarray(getattr(exact, f)),
+                                      err_msg=f)
