@@ -33,10 +33,10 @@ alone (the gather of each chunk's window and the block write; its ``delay`` rows
 a third to a half of the scoring path, depending on the run: XLA:CPU emits the gather
 as scalar loads (its target options ask LLVM for no vector gathers on AVX-512 CPUs,
 and with the ISA capped at AVX2 LLVM scalarises them too), about five instructions
-per element, and each step of the chunk loop as nine fused loops over the lanes. Taking parts out of the
-kernel one at a time (4,096 lanes) put the S1 sums at about 35 % (the crossing count
-alone about 12 %) and the plant and PID loop at about 25 % (half of that the validity
-checks). Keeping the sums per row of the chunk, keeping indices and counts in floating
+per element, and each step of the chunk loop as nine fused loops over the lanes.
+Taking parts out of the kernel one at a time (4,096 lanes) put the S1 sums at about
+35 % (the crossing count alone about 12 %) and the plant and PID loop at about 25 %
+(half of that the validity checks). Keeping the sums per row of the chunk, keeping indices and counts in floating
 point, and judging validity once per chunk after the loop were each no faster or
 slower. Two things about XLA:CPU decide the rest of the design. A scan runs fast only
 when XLA compiles the whole loop into one function (``jaxsim.host`` lifts the size
