@@ -281,7 +281,8 @@ def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, mode: str, 
     # Trajectory blocks are fetched as soon as they are launched (each holds
     # [lanes, N] arrays); scoring blocks one behind.
     for idx, out in (_one_behind(launched()) if mode == "score" else launched()):
-        res = jax.tree.map(lambda a, m=len(idx): np.asarray(a)[:m], out)
+        m = len(idx)
+        res = jax.tree.map(lambda a: np.asarray(a)[:m], out)
         if on_block is not None:
             on_block(len(idx))
         yield idx, res

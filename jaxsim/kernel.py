@@ -36,17 +36,18 @@ and with the ISA capped at AVX2 LLVM scalarises them too), about five instructio
 per element, and each step of the chunk loop as nine fused loops over the lanes.
 Taking parts out of the kernel one at a time (4,096 lanes) put the S1 sums at about
 35 % (the crossing count alone about 12 %) and the plant and PID loop at about 25 %
-(half of that the validity checks). Keeping the sums per row of the chunk, keeping indices and counts in floating
-point, and judging validity once per chunk after the loop were each no faster or
-slower. Two things about XLA:CPU decide the rest of the design. A scan runs fast only
-when XLA compiles the whole loop into one function (``jaxsim.host`` lifts the size
-limit for that); otherwise each fused loop of the body is dispatched on every
-iteration. And an unrolled chain of steps is re-evaluated by every fused loop that
-consumes it, so the chunk's steps are a loop that writes each sample once. Chunks of 8
-and blocks of 128 lanes per core (buffers in L2) are the best trade-off measured; a
-lane-major buffer (one contiguous slice per lane instead of a gather), a skewed buffer
-(per-lane scatter on write), a buffer tiled by 8 steps per lane (each window within
-two cache lines) and a gather from the flattened buffer were no faster or slower.
+(half of that the validity checks). Keeping the sums per row of the chunk, keeping
+indices and counts in floating point, and judging validity once per chunk after the
+loop were each no faster or slower. Two things about XLA:CPU decide the rest of the
+design. A scan runs fast only when XLA compiles the whole loop into one function
+(``jaxsim.host`` lifts the size limit for that); otherwise each fused loop of the
+body is dispatched on every iteration. And an unrolled chain of steps is re-evaluated
+by every fused loop that consumes it, so the chunk's steps are a loop that writes each
+sample once. Chunks of 8 and blocks of 128 lanes per core (buffers in L2) are the
+best trade-off measured; a lane-major buffer (one contiguous slice per lane instead
+of a gather), a skewed buffer (per-lane scatter on write), a buffer tiled by 8 steps
+per lane (each window within two cache lines) and a gather from the flattened buffer
+were no faster or slower.
 """
 
 from __future__ import annotations
