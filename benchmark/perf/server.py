@@ -11,6 +11,12 @@ The servers run in this process on loopback ports (so they share the compiled la
 buckets with the in-process baseline); client threads and servers therefore share the
 GIL, which makes the wire numbers slightly pessimistic. Compile time is reported apart
 from run time. Speed is printed, never asserted.
+
+Below the table, one line per server says where a GRPO step's time goes, from the
+batcher's own counters over the timed steps: evaluate calls per step, rows per call, and
+the time inside ``jaxsim.evaluate`` against the mean step (the rest is decoding and
+encoding, gRPC and the hand-over between threads); the last line times the Python-side
+conversions of one sweep call.
 """
 
 from __future__ import annotations
@@ -145,8 +151,11 @@ def _pct(values, q) -> float:
     return float(np.percentile(np.asarray(values) * 1e3, q))
 
 
-def _grpo(call, cols: dict, clients: int, per: int, steps: int) -> dict:
-    """Lock-step steps: every client fires ``per`` candidates; step = slowest client."""
+def _grpo(call, cols: dict, clients: int, per: int, steps: int, on_start=None) -> dict:
+    """Lock-step steps: every client fires ``per`` candidates; step = slowest client.
+
+    ``on_start`` is called once, after the warm-up step and before the first timed one
+    (all clients idle), e.g. to reset a server's batch counters."""
     barrier = threading.Barrier(clients + 1)
     step_lat: list[float] = []
     call_lat: list[list[float]] = [[] for _ in range(clients)]
@@ -170,6 +179,8 @@ def _grpo(call, cols: dict, clients: int, per: int, steps: int) -> dict:
         th.start()
     wall = 0.0
     for s in range(steps + 1):
+        if s == 1 and on_start is not None:
+            on_start()
         barrier.wait()
         t0 = time.perf_counter()
         barrier.wait()
@@ -183,6 +194,7 @@ def _grpo(call, cols: dict, clients: int, per: int, steps: int) -> dict:
         raise errors[0]
     calls = [x for lat in call_lat for x in lat]
     return {
+        "wall_s": wall,
         "cand_per_s": clients * per * steps / wall,
         "p50": _pct(calls, 50),
         "p99": _pct(calls, 99),
@@ -311,13 +323,10 @@ def main(argv=None) -> int:
                     _local.c = next(_pool)
             return _local.c.score(**cols)
 
-        rows.append(
-            (
-                grpo_label,
-                label,
-                _grpo(wire, grpo_cols, args.clients, args.candidates, args.steps),
-            )
-        )
+        grpo = _grpo(wire, grpo_cols, args.clients, args.candidates, args.steps,
+                     on_start=srv.batcher.take_stats)
+        grpo["batches"] = srv.batcher.take_stats()  # the timed steps' evaluate calls
+        rows.append((grpo_label, label, grpo))
         if cfg.batching:
             rows.append((sweep_label, "in-process", sweep_inproc))
             sweep_client = RewardClient(srv.address, timeout=3600)
@@ -356,9 +365,25 @@ def main(argv=None) -> int:
         f"p99 of one {args.clients * args.candidates}-candidate training step (batching on): "
         f"{on['step_p99']:.0f} ms  (target < 250 ms)"
     )
+    for path in ("server, batching on", "server, batching off"):
+        print(_step_line(path, by[(grpo_label, path)], args.steps))
     print()
     print(_conversion_line(sweep_cols, jaxsim.evaluate(**sweep_cols, config=config), config))
     return 0
+
+
+def _step_line(path: str, r: dict, steps: int) -> str:
+    """Where a GRPO step's time goes on a server: its evaluate calls against the rest."""
+    b = r["batches"]
+    step_ms = 1e3 * r["wall_s"] / steps
+    eval_ms = 1e3 * b.busy_s / steps
+    return (
+        f"GRPO step, {path}: {b.calls / steps:.2f} evaluate calls per step of "
+        f"{b.rows / b.calls:.0f} rows each (lane-bucket fill {b.fill:.2f}), "
+        f"{eval_ms:.1f} ms of the {step_ms:.1f} ms mean step in evaluate "
+        f"({100 * eval_ms / step_ms:.0f} %); the rest is request/response conversion, "
+        f"gRPC and thread hand-offs"
+    )
 
 
 def _conversion_line(cols: dict, out: dict, config) -> str:
