@@ -150,11 +150,13 @@ def _block_devices(lanes: int, n_dev: int) -> int:
 
 
 # Lanes per device are padded to a power of two up to VECTOR_LANES and to a multiple
-# of it beyond: XLA:CPU's loops over lanes run VECTOR_LANES at a time (8 doubles per
-# 512-bit vector, 4 interleaved), and a remainder runs element by element. Measured
-# (score path, 2 devices): 80 lanes (40 per device) 12.9 ms and 96 lanes 15.5 ms,
-# against 10.9 ms for 128.
-VECTOR_LANES = 32
+# of it beyond: one 512-bit vector of doubles (half of one of floats, which measured
+# no slower than whole ones). A device's cost grows with its padded lanes, so coarser
+# groups only waste work. Measured (score path, float64, 2 devices, paper horizon,
+# min of 30 interleaved calls): 80 lanes run as 2 x 40 in 7.6 ms, as 2 x 48 in 8.0 ms
+# and as 2 x 64 (groups of 32) in 9.6 ms; 160 lanes as 2 x 80 in 11.6 ms against
+# 14.1 ms as 2 x 96; a 24-lane device costs what a 32-lane one does.
+VECTOR_LANES = 8
 
 
 def _block_shape(lanes: int, n_dev: int) -> tuple[int, int]:

@@ -352,38 +352,41 @@ def test_small_blocks_are_not_spread_over_many_devices():
     assert ev._block_devices(4 * per, 2) == 2
 
 
-def test_lanes_per_device_are_padded_to_whole_vector_groups():
-    """Per device: a power of two up to VECTOR_LANES (32), a multiple of it beyond."""
+def test_lanes_per_device_are_padded_to_whole_vectors():
+    """Per device: a power of two up to VECTOR_LANES (8), a multiple of it beyond."""
     ev = _evaluate
-    assert ev.VECTOR_LANES == 32
+    assert ev.VECTOR_LANES == 8
     assert ev._block_shape(16, 2) == (2, 16)
-    assert ev._block_shape(80, 2) == (2, 128)  # 40 per device -> 64
-    assert ev._block_shape(40, 2) == (2, 64)  # 20 -> 32
-    assert ev._block_shape(24, 1) == (1, 32)
+    assert ev._block_shape(80, 2) == (2, 80)  # 40 per device: five vectors
+    assert ev._block_shape(40, 2) == (2, 48)  # 20 -> 24
+    assert ev._block_shape(24, 1) == (1, 24)
     assert ev._block_shape(256, 2) == (2, 256)
-    assert ev._block_shape(300, 2) == (2, 320)  # 150 -> 160
+    assert ev._block_shape(300, 2) == (2, 304)  # 150 -> 152
     assert ev._block_shape(1, 2) == (1, 1)
+    assert ev._block_shape(6, 1) == (1, 8)
     assert ev._block_shape(12, 1) == (1, 16)
     for lanes in range(1, 700, 7):
         for n_dev in (1, 2, 3, 16):
             dev, size = ev._block_shape(lanes, n_dev)
             per = size // dev
             assert size % dev == 0 and size >= lanes and dev == ev._block_devices(lanes, n_dev)
-            assert (per & (per - 1) == 0) if per <= 32 else per % 32 == 0
+            vec = ev.VECTOR_LANES
+            assert (per & (per - 1) == 0) if per <= vec else per % vec == 0
 
 
 def test_padding_to_vector_groups_does_not_change_results():
-    """An 80-lane batch (run as 2 x 64 lanes) equals the same lanes run one by one."""
+    """A 75-lane batch (run as 2 x 40 lanes) equals the same lanes run one by one."""
     rng = np.random.default_rng(7)
-    n = 80
+    n = 75
     plants = jaxsim.PlantBatch(rng.uniform(0.5, 2.0, n), rng.uniform(5.0, 30.0, n),
                                np.where(rng.random(n) < 0.5, rng.uniform(1.0, 5.0, n), 0.0),
                                rng.uniform(0.0, 5.0, n))
     gains = jaxsim.Gains(rng.uniform(0.1, 2.0, n), rng.uniform(0.0, 0.2, n), rng.uniform(0.0, 1.0, n))
     cfg = jaxsim.EvalConfig(sim=jaxsim.SimConfig(sim_time=60.0, n_samples=601), features=False,
-                            lane_buckets=(1, 80))
+                            lane_buckets=(1, 75))
+    assert _evaluate._block_shape(75, 2) == (2, 80)  # 5 padding lanes
     batched = jaxsim.simulate_metrics(plants, gains, cfg)
-    for i in (0, 39, 40, 79):
+    for i in (0, 37, 38, 74):
         one = jaxsim.simulate_metrics(jaxsim.PlantBatch(*(a[i:i + 1] for a in plants)),
                                       jaxsim.Gains(*(a[i:i + 1] for a in gains)), cfg)
         for name in ("iae", "overshoot_pct", "settling_time", "control_rms", "y_final"):
