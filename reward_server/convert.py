@@ -524,19 +524,17 @@ def _metrics_and_stability(out: Mapping[str, np.ndarray]) -> tuple[list, list]:
     return _rows(out, _METRICS_FIELDS), _rows(out, _STABILITY_FIELDS)
 
 
-def score_response_from_columns(
+def score_result_rows(
     out: Mapping[str, np.ndarray],
     parsed: Mapping[str, np.ndarray],
     group_id: Sequence[str],
-    *,
-    reward_version: str,
-    sim: pb.SimSettings,
-    criteria: pb.CriteriaSettings,
-) -> pb.ScoreResponse:
-    """Encode ``jaxsim.evaluate``'s output (and the simulated gains) as a ScoreResponse.
+) -> np.ndarray:
+    """Every row of ``jaxsim.evaluate``'s output encoded as one ScoreResult message body:
+    an object array of bytes, row-aligned (so it is sliced per request like any column).
 
-    The results are laid out column-wise (``reward_server.wire``) and parsed once:
-    about 10x faster than building a message object per item.
+    The rows are laid out column-wise (``reward_server.wire``): about 10x faster than
+    building a message object per item, and the micro-batcher encodes a whole coalesced
+    batch at once.
     """
     n = len(out["reward"])
     failure = [str(f) for f in np.asarray(out["failure_reason"], dtype=object).reshape(n)]
@@ -559,12 +557,39 @@ def score_response_from_columns(
         wire.embedded(5, wire.scalar_rows(pb.Stability.DESCRIPTOR, out, n)),
         wire.scalar_rows(result, top, n, ["success", "safe", "status"]),
     ], axis=1)
+    group_id = [str(g) for g in group_id]
     reasons = {f: wire.string_field(9, f) for f in set(failure)}
-    groups = {g: wire.string_field(10, g) for g in set(map(str, group_id))}
-    bodies = [row + reasons[f] + groups[str(g)]
-              for row, f, g in zip(wire.row_bytes(fixed), failure, group_id)]
+    groups = {g: wire.string_field(10, g) for g in set(group_id)}
+    rows = np.empty(n, dtype=object)
+    rows[:] = [row + reasons[f] + groups[g]
+               for row, f, g in zip(wire.row_bytes(fixed), failure, group_id)]
+    return rows
+
+
+def score_response_from_rows(
+    rows: Sequence[bytes],
+    *,
+    reward_version: str,
+    sim: pb.SimSettings,
+    criteria: pb.CriteriaSettings,
+) -> pb.ScoreResponse:
+    """A ScoreResponse holding the encoded ``rows`` (see :func:`score_result_rows`) in order."""
     rest = pb.ScoreResponse(reward_version=reward_version, sim=sim, criteria=criteria)
-    return pb.ScoreResponse.FromString(wire.repeated(1, bodies) + rest.SerializeToString())
+    return pb.ScoreResponse.FromString(wire.repeated(1, list(rows)) + rest.SerializeToString())
+
+
+def score_response_from_columns(
+    out: Mapping[str, np.ndarray],
+    parsed: Mapping[str, np.ndarray],
+    group_id: Sequence[str],
+    *,
+    reward_version: str,
+    sim: pb.SimSettings,
+    criteria: pb.CriteriaSettings,
+) -> pb.ScoreResponse:
+    """Encode ``jaxsim.evaluate``'s output (and the simulated gains) as a ScoreResponse."""
+    return score_response_from_rows(score_result_rows(out, parsed, group_id),
+                                    reward_version=reward_version, sim=sim, criteria=criteria)
 
 
 def simulate_response_from_columns(

@@ -80,7 +80,7 @@ class RewardServer:
         self.cfg = cfg
         self.eval_config = service.eval_config(cfg)
         self.batcher = MicroBatcher(
-            lambda cols: service.evaluate_columns(cols, self.eval_config),
+            lambda cols: service.evaluate_and_encode(cols, self.eval_config),
             max_lanes=cfg.max_batch_lanes,
             max_wait_s=cfg.max_wait_s,
             enabled=cfg.batching,

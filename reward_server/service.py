@@ -76,7 +76,7 @@ def settings_messages(
 def evaluate_columns(
     columns: dict[str, Any], config: jaxsim.EvalConfig
 ) -> dict[str, Any]:
-    """One ``jaxsim.evaluate`` call on decoded columns (the batcher's evaluate_fn)."""
+    """One ``jaxsim.evaluate`` call on decoded columns."""
     completion = columns["completion"]
     has_completion = any(c is not None for c in completion)
     return jaxsim.evaluate(
@@ -94,6 +94,29 @@ def evaluate_columns(
         truncated=columns["truncated"] if has_completion else None,
         config=config,
     )
+
+
+#: The batch output's column of encoded ScoreResult rows (see :func:`evaluate_and_encode`).
+ENCODED_ROWS = "encoded_score_results"
+
+
+def evaluate_and_encode(
+    columns: dict[str, Any], config: jaxsim.EvalConfig
+) -> dict[str, Any]:
+    """The micro-batcher's evaluate function: one ``jaxsim.evaluate`` call on the
+    coalesced columns, plus every row's ScoreResult encoded once for the whole batch
+    (``ENCODED_ROWS``). The batcher slices it per request like any other column, so a
+    Score request's response is only its rows joined. Encoding five 16-row responses
+    one by one took 2.3x as long as one 80-row encoding (1.65 against 0.73 ms, with
+    raw completions), and that time sits between a training step's simulation and its
+    replies."""
+    out = dict(evaluate_columns(columns, config))
+    group_id = columns["group_id"]  # None on the rows of Simulate requests
+    if any(g is not None for g in group_id):
+        out[ENCODED_ROWS] = convert.score_result_rows(
+            out, parsed_gains(columns, out), ["" if g is None else g for g in group_id]
+        )
+    return out
 
 
 def parsed_gains(columns: dict[str, Any], out: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -219,14 +242,11 @@ class RewardServicer(pb_grpc.RewardServiceServicer):
         try:
             self._check_ready(context)
             cols = self._decode(convert.columns_from_score_request, request, context)
-            group_id = cols.pop("group_id")
-            n = len(group_id)
+            n = len(cols["group_id"])
             handle = self.batcher.submit(cols, n, self._deadline(context))
             out = self._wait(handle, context, "Score")
-            resp = convert.score_response_from_columns(
-                out,
-                parsed_gains(cols, out),
-                group_id,
+            resp = convert.score_response_from_rows(
+                out[ENCODED_ROWS],
                 reward_version=REWARD_VERSION,
                 sim=self.sim_settings,
                 criteria=self.criteria_settings,
@@ -252,6 +272,7 @@ class RewardServicer(pb_grpc.RewardServiceServicer):
                 prev_iae=np.full(n, np.nan),
                 completion=np.full(n, None, dtype=object),
                 truncated=np.zeros(n, dtype=bool),
+                group_id=np.full(n, None, dtype=object),  # not a Score row
             )
             deadline = self._deadline(context)
             handle = self.batcher.submit(cols, n, deadline)

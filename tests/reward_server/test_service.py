@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import grpc
 import grpc_testing
@@ -22,7 +23,7 @@ DESC = pb.DESCRIPTOR.services_by_name["RewardService"]
 @pytest.fixture(scope="module")
 def servicer(short_cfg, eval_config):
     batcher = MicroBatcher(
-        lambda cols: service.evaluate_columns(cols, eval_config),
+        lambda cols: service.evaluate_and_encode(cols, eval_config),
         max_lanes=short_cfg.max_batch_lanes,
         max_wait_s=0.0,
         lane_buckets=short_cfg.lane_buckets,
@@ -130,3 +131,64 @@ def test_oversized_trajectory_request_is_refused(servicer):
     assert code == grpc.StatusCode.INVALID_ARGUMENT
     assert details.startswith("decimate: 40 trajectories x 3 signals x 4001 samples")
     assert np.isfinite(float(details.split("(")[1].split()[0]))
+
+
+def test_coalesced_score_and_simulate_calls_each_get_their_own_rows(servicer, eval_config):
+    """Two Score calls and a Simulate call queued together run as one batch; each Score
+    reply holds exactly its own rows (encoded once for the batch) and group ids."""
+    batcher = servicer.batcher
+    gate = threading.Event()
+    blocker = batcher.submit_call(lambda: gate.wait(30))
+    batcher.take_stats()
+    score_rows = {"a": [0, 5, 13], "b": [21, 30]}
+    requests = {
+        name: convert.score_request_from_columns(
+            **take(grid(), idx), group_id=[f"{name}{i}" for i in range(len(idx))]
+        )
+        for name, idx in score_rows.items()
+    }
+    sim_items = convert.score_request_from_columns(**take(grid(), [40, 47])).items
+    requests["sim"] = pb.SimulateRequest(
+        items=[pb.SimulateItem(process=it.process, gains=it.current) for it in sim_items]
+    )
+    replies = {}
+
+    def call(name):
+        method = "Simulate" if name == "sim" else "Score"
+        replies[name] = _call(servicer, method, requests[name])
+
+    threads = [threading.Thread(target=call, args=(name,)) for name in requests]
+    try:
+        for t in threads:
+            t.start()
+        deadline = time.monotonic() + 20
+        while len(batcher._pending) < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert len(batcher._pending) == 3
+    finally:
+        gate.set()
+        blocker.result(30)
+    for t in threads:
+        t.join(60)
+    stats = batcher.take_stats()
+    assert (stats.calls, stats.jobs, stats.rows) == (1, 3, 7)
+    for name, idx in score_rows.items():
+        response, code, _ = replies[name]
+        assert code == grpc.StatusCode.OK
+        cols = take(grid(), idx)
+        local = jaxsim.evaluate(**cols, config=eval_config)
+        results = convert.result_columns(response.results)
+        wire = {**{k: local[k] for k in local if k not in results}, **results}
+        assert_same_output({k: wire[k] for k in local}, local, name)
+        assert [r.group_id for r in response.results] == [f"{name}{i}" for i in range(len(idx))]
+    response, code, _ = replies["sim"]
+    assert code == grpc.StatusCode.OK and len(response.results) == 2
+
+
+def test_rows_are_encoded_only_for_batches_holding_score_rows(eval_config):
+    cols = convert.columns_from_score_request(
+        convert.score_request_from_columns(**take(grid(), [0, 1])), convert.Limits()
+    )
+    assert service.ENCODED_ROWS in service.evaluate_and_encode(cols, eval_config)
+    cols["group_id"] = np.full(2, None, dtype=object)  # as Simulate requests submit
+    assert service.ENCODED_ROWS not in service.evaluate_and_encode(cols, eval_config)
