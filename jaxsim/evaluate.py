@@ -447,7 +447,8 @@ def _has_text(v) -> bool:
 
 def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, completion=None,
              trajectories: bool = False, *, truncated=None, config: EvalConfig = EvalConfig(),
-             errors: str = "raise", progress=None) -> dict[str, np.ndarray]:
+             errors: str = "raise", progress=None,
+             scored_gains: bool = False) -> dict[str, np.ndarray]:
     """Simulate, check and score PID candidates given as columns; returns columns.
 
     Args:
@@ -465,10 +466,14 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
         column; "mark" scores every good row and puts "invalid_input: ..." into the
         bad rows' failure_reason, with NaN results.
       progress: optional callable receiving the number of lanes finished per block.
+      scored_gains: also return "scored_kp", "scored_ki", "scored_kd", the gains each
+        row was simulated with (parsed from its completion, or its own kp/ki/kd; NaN
+        where a completion did not parse), so a caller need not parse again.
 
     Returns:
       dict with the keys of OUTPUT_COLUMNS (plus "prev_iae", "completion",
-      "truncated" when given, right after the inputs), NumPy arrays of length rows.
+      "truncated" when given, right after the inputs, and the scored gains last when
+      asked for), NumPy arrays of length rows.
     """
     if errors not in ("raise", "mark"):
         raise ValueError(f"errors must be 'raise' or 'mark', got {errors!r}")
@@ -576,6 +581,8 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
         "r_iae": nan_bad(rb.r_iae), "r_gain": nan_bad(rb.r_gain), "r_fmt": nan_bad(rb.r_fmt),
         "q": nan_bad(rb.q), "failure_reason": reasons,
     })
+    if scored_gains:
+        out.update(scored_kp=cand.kp, scored_ki=cand.ki, scored_kd=cand.kd)
     if trajectories:
         m_samples = config.sim.n_samples
         out["time"] = np.arange(m_samples) * config.sim.dt

@@ -276,8 +276,8 @@ def score_request_from_columns(
     if has_text.any():
         cut = b"\x10\x01"  # Completion.truncated = true
         candidate = [c if t is None else
-                     wire.repeated(5, [wire.string_field(1, t) + (cut if trunc[i] else b"")])
-                     for i, (c, t) in enumerate(zip(candidate, texts))]
+                     wire.length_delimited(5, wire.string_field(1, t) + (cut if cut_i else b""))
+                     for c, t, cut_i in zip(candidate, texts, trunc.tolist())]
     columns.append(candidate)
     return pb.ScoreRequest.FromString(
         wire.repeated(1, [b"".join(parts) for parts in zip(*columns)]))
@@ -524,13 +524,10 @@ def _metrics_and_stability(out: Mapping[str, np.ndarray]) -> tuple[list, list]:
     return _rows(out, _METRICS_FIELDS), _rows(out, _STABILITY_FIELDS)
 
 
-def score_result_rows(
-    out: Mapping[str, np.ndarray],
-    parsed: Mapping[str, np.ndarray],
-    group_id: Sequence[str],
-) -> np.ndarray:
-    """Every row of ``jaxsim.evaluate``'s output encoded as one ScoreResult message body:
-    an object array of bytes, row-aligned (so it is sliced per request like any column).
+def score_result_rows(out: Mapping[str, np.ndarray], group_id: Sequence[str]) -> np.ndarray:
+    """Every row of ``jaxsim.evaluate(..., scored_gains=True)``'s output encoded as one
+    ScoreResult message body (its ``parsed`` gains are the scored ones): an object array
+    of bytes, row-aligned (so it is sliced per request like any column).
 
     The rows are laid out column-wise (``reward_server.wire``): about 10x faster than
     building a message object per item, and the micro-batcher encodes a whole coalesced
@@ -547,7 +544,7 @@ def score_result_rows(
         "status": np.where(unsafe, pb.ITEM_STATUS_UNSAFE,
                            np.where(success, pb.ITEM_STATUS_SUCCESS, pb.ITEM_STATUS_SAFE)),
     }
-    gains = {g: parsed[f"parsed_{g}"] for g in ("kp", "ki", "kd")}
+    gains = {g: out[f"scored_{g}"] for g in ("kp", "ki", "kd")}
     result = pb.ScoreResult.DESCRIPTOR
     fixed = np.concatenate([
         wire.scalar_rows(result, top, n, ["reward"]),
@@ -580,15 +577,14 @@ def score_response_from_rows(
 
 def score_response_from_columns(
     out: Mapping[str, np.ndarray],
-    parsed: Mapping[str, np.ndarray],
     group_id: Sequence[str],
     *,
     reward_version: str,
     sim: pb.SimSettings,
     criteria: pb.CriteriaSettings,
 ) -> pb.ScoreResponse:
-    """Encode ``jaxsim.evaluate``'s output (and the simulated gains) as a ScoreResponse."""
-    return score_response_from_rows(score_result_rows(out, parsed, group_id),
+    """Encode ``jaxsim.evaluate(..., scored_gains=True)``'s output as a ScoreResponse."""
+    return score_response_from_rows(score_result_rows(out, group_id),
                                     reward_version=reward_version, sim=sim, criteria=criteria)
 
 

@@ -93,6 +93,7 @@ def evaluate_columns(
         completion=completion if has_completion else None,
         truncated=columns["truncated"] if has_completion else None,
         config=config,
+        scored_gains=True,  # the replies carry them; parsing once is enough
     )
 
 
@@ -114,30 +115,9 @@ def evaluate_and_encode(
     group_id = columns["group_id"]  # None on the rows of Simulate requests
     if any(g is not None for g in group_id):
         out[ENCODED_ROWS] = convert.score_result_rows(
-            out, parsed_gains(columns, out), ["" if g is None else g for g in group_id]
+            out, ["" if g is None else g for g in group_id]
         )
     return out
-
-
-def parsed_gains(columns: dict[str, Any], out: dict[str, Any]) -> dict[str, np.ndarray]:
-    """The gains each row was scored with: parsed from its completion, or its own."""
-    if all(f"parsed_{g}" in out for g in ("kp", "ki", "kd")):
-        return {
-            f"parsed_{g}": np.asarray(out[f"parsed_{g}"]) for g in ("kp", "ki", "kd")
-        }
-    parsed = {
-        f"parsed_{g}": np.array(columns[g], dtype=np.float64)
-        for g in ("kp", "ki", "kd")
-    }
-    for i, text in enumerate(columns["completion"]):
-        if text is not None:
-            p = jaxsim.parse_completion(text, truncated=bool(columns["truncated"][i]))
-            parsed["parsed_kp"][i], parsed["parsed_ki"][i], parsed["parsed_kd"][i] = (
-                p.kp,
-                p.ki,
-                p.kd,
-            )
-    return parsed
 
 
 @dataclasses.dataclass

@@ -19,6 +19,7 @@ keep their IEEE bits.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -30,8 +31,13 @@ _SCALAR = frozenset({_T.TYPE_DOUBLE, _T.TYPE_BOOL, _T.TYPE_INT64, _T.TYPE_INT32,
                      _T.TYPE_UINT64, _T.TYPE_UINT32, _T.TYPE_ENUM})
 
 
+_ONE_BYTE = tuple(bytes((v,)) for v in range(0x80))
+
+
 def varint(value: int) -> bytes:
     """Minimal varint of a non-negative int (negative ints as their 64-bit two's complement)."""
+    if 0 <= value < 0x80:  # most lengths and tags: one byte
+        return _ONE_BYTE[value]
     value &= (1 << 64) - 1
     out = bytearray()
     while True:
@@ -44,14 +50,20 @@ def varint(value: int) -> bytes:
             return bytes(out)
 
 
+@functools.cache
 def _tag(number: int, wire_type: int) -> bytes:
+    # Cached: a small request or reply writes dozens of tags, and at 16 rows the
+    # per-call Python work, not the NumPy work, is what encoding costs.
     return varint((number << 3) | wire_type)
 
 
 def _prefixed(tag: bytes, body: np.ndarray) -> np.ndarray:
     """``tag`` in front of every row of ``body`` [n, w] (uint8)."""
-    head = np.broadcast_to(np.frombuffer(tag, np.uint8), (body.shape[0], len(tag)))
-    return np.concatenate([head, body], axis=1)
+    k = len(tag)
+    out = np.empty((body.shape[0], k + body.shape[1]), np.uint8)
+    out[:, :k] = np.frombuffer(tag, np.uint8)
+    out[:, k:] = body
+    return out
 
 
 def _varint_columns(values: np.ndarray) -> np.ndarray:
@@ -98,8 +110,12 @@ def string_field(number: int, text: str) -> bytes:
     """One encoded string field (empty for "", as proto3 writes it)."""
     if not text:
         return b""
-    data = text.encode("utf-8")
-    return _tag(number, _LEN) + varint(len(data)) + data
+    return length_delimited(number, text.encode("utf-8"))
+
+
+def length_delimited(number: int, body: bytes) -> bytes:
+    """One length-delimited field ``number`` (a string, bytes or sub-message body)."""
+    return _tag(number, _LEN) + varint(len(body)) + body
 
 
 def row_bytes(table: np.ndarray, present: np.ndarray | None = None) -> list[bytes]:

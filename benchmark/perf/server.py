@@ -368,7 +368,8 @@ def main(argv=None) -> int:
     for path in ("server, batching on", "server, batching off"):
         print(_step_line(path, by[(grpo_label, path)], args.steps))
     print()
-    print(_conversion_line(sweep_cols, jaxsim.evaluate(**sweep_cols, config=config), config))
+    print(_conversion_line(sweep_cols, jaxsim.evaluate(**sweep_cols, config=config,
+                                                        scored_gains=True), config))
     return 0
 
 
@@ -390,7 +391,6 @@ def _conversion_line(cols: dict, out: dict, config) -> str:
     """Where the wire overhead goes: the Python-side conversions of one sweep call."""
     from reward_server import convert
     from reward_server.proto import reward_pb2 as pb
-    from reward_server.service import parsed_gains
 
     def best(fn, repeats=5):
         times = []
@@ -407,7 +407,7 @@ def _conversion_line(cols: dict, out: dict, config) -> str:
 
     def build_response():
         return convert.score_response_from_columns(
-            out, parsed_gains(decoded, out), decoded["group_id"], reward_version="v",
+            out, decoded["group_id"], reward_version="v",
             sim=pb.SimSettings(), criteria=pb.CriteriaSettings())
 
     request = build_request()

@@ -156,3 +156,27 @@ def test_format_gains_rejects_non_finite(bad):
 def test_non_string_is_a_type_error():
     with pytest.raises(TypeError, match=r"text must be a str, got NoneType"):
         parse_completion(None)
+
+
+def test_evaluate_returns_the_gains_it_scored_when_asked():
+    """scored_gains: parsed gains on text rows (NaN where nothing parsed), the row's own
+    kp/ki/kd elsewhere; without the flag the output keeps exactly its usual keys."""
+    import numpy as np
+
+    import jaxsim
+
+    texts = ["P:1.2; I:0.01; D:3", "Kp = 0.8, Ki = 0.02, Kd = 0", "no gains here", None]
+    cols = dict(system=["fopdt"] * 4, k=[1.0] * 4, t=[20.0] * 4, tau1=[NAN] * 4,
+                tau2=[NAN] * 4, theta=[2.0] * 4, kp=[0.5, 0.5, 0.5, 0.7],
+                ki=[0.05] * 4, kd=[0.0, 0.0, 0.0, 1.5], completion=texts)
+    cfg = jaxsim.EvalConfig(sim=jaxsim.SimConfig(sim_time=100.0, n_samples=1001))
+    plain = jaxsim.evaluate(**cols, config=cfg)
+    with_gains = jaxsim.evaluate(**cols, config=cfg, scored_gains=True)
+    assert not any(k.startswith("scored_") for k in plain)
+    assert list(with_gains)[:len(plain)] == list(plain)
+    for key in plain:
+        np.testing.assert_array_equal(with_gains[key], plain[key], err_msg=key)
+    for g in ("kp", "ki", "kd"):
+        want = [getattr(parse_completion(t), g) for t in texts[:3]] + [cols[g][3]]
+        np.testing.assert_array_equal(with_gains[f"scored_{g}"], want, err_msg=g)
+    assert math.isnan(with_gains["scored_kp"][2])

@@ -200,7 +200,7 @@ def _fake_output(n):
 
 def test_score_response_round_trip_keeps_values_and_dtypes():
     out = _fake_output(3)
-    parsed = {f"parsed_{g}": np.array([1.0, np.nan, 2.0]) for g in ("kp", "ki", "kd")}
+    out.update({f"scored_{g}": np.array([1.0, np.nan, 2.0]) for g in ("kp", "ki", "kd")})
     sim = pb.SimSettings(
         sim_time=400.0,
         n_samples=4001,
@@ -211,7 +211,6 @@ def test_score_response_round_trip_keeps_values_and_dtypes():
     )
     resp = convert.score_response_from_columns(
         out,
-        parsed,
         ["g0", "g1", "g2"],
         reward_version="v-test",
         sim=sim,

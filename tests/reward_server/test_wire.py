@@ -7,7 +7,7 @@ from reward_server import convert, wire
 from reward_server.proto import reward_pb2 as pb
 
 
-def _reference_response(out, parsed, group_id, reward_version, sim, criteria):
+def _reference_response(out, group_id, reward_version, sim, criteria):
     """ScoreResponse built one message object per item, straight from the proto's fields."""
     results = []
     for i in range(len(out["reward"])):
@@ -20,7 +20,7 @@ def _reference_response(out, parsed, group_id, reward_version, sim, criteria):
 
         results.append(pb.ScoreResult(
             reward=float(out["reward"][i]), components=sub(pb.RewardComponents),
-            parsed=pb.Gains(**{g: float(parsed[f"parsed_{g}"][i]) for g in ("kp", "ki", "kd")}),
+            parsed=pb.Gains(**{g: float(out[f"scored_{g}"][i]) for g in ("kp", "ki", "kd")}),
             metrics=sub(pb.Metrics), stability=sub(pb.Stability), success=success,
             safe=not failure, status=status, failure_reason=failure, group_id=str(group_id[i])))
     return pb.ScoreResponse(results=results, reward_version=reward_version, sim=sim, criteria=criteria)
@@ -46,21 +46,21 @@ def _random_output(n, rng):
     out["success"] = rng.random(n) < 0.5
     out["failure_reason"] = np.array(rng.choice(["", "", "parse_error", "divergent", "routh_unstable"], n),
                                      dtype=object)
-    parsed = {f"parsed_{g}": doubles() for g in ("kp", "ki", "kd")}
+    out.update({f"scored_{g}": doubles() for g in ("kp", "ki", "kd")})
     groups = rng.choice(["", "g0", "grüppe-1", "x" * 300], n)
-    return out, parsed, list(groups)
+    return out, list(groups)
 
 
 @pytest.mark.parametrize("n", [0, 1, 7, 1000])
 def test_score_response_matches_item_by_item_messages(n):
     rng = np.random.default_rng(n)
-    out, parsed, groups = _random_output(n, rng)
+    out, groups = _random_output(n, rng)
     sim = pb.SimSettings(sim_time=4000.0, n_samples=40001, setpoint=1.0, y_bound=3.0,
                          dtype="float64", max_theta=200.0)
     crit = pb.CriteriaSettings()
-    fast = convert.score_response_from_columns(out, parsed, groups, reward_version="v1",
+    fast = convert.score_response_from_columns(out, groups, reward_version="v1",
                                                sim=sim, criteria=crit)
-    ref = _reference_response(out, parsed, groups, "v1", sim, crit)
+    ref = _reference_response(out, groups, "v1", sim, crit)
     # Byte-equal canonical serialisations: every field value equal, NaN bits included.
     assert fast.SerializeToString(deterministic=True) == ref.SerializeToString(deterministic=True)
     assert len(fast.results) == n
