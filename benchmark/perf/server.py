@@ -9,8 +9,10 @@ micro-batching on and off, measured in one run so the ratios are comparable:
 
 The servers run in this process on loopback ports (so they share the compiled lane
 buckets with the in-process baseline); client threads and servers therefore share the
-GIL, which makes the wire numbers slightly pessimistic. Compile time is reported apart
-from run time. Speed is printed, never asserted.
+GIL, which makes the wire numbers slightly pessimistic. The sweep's in-process and
+server calls alternate, so the wire overhead compares calls made in the same spells of
+this machine's varying speed. Compile time is reported apart from run time. Speed is
+printed, never asserted.
 
 Below the table, one line per server says where a GRPO step's time goes, from the
 batcher's own counters over the timed steps: evaluate calls per step, rows per call, and
@@ -203,19 +205,26 @@ def _grpo(call, cols: dict, clients: int, per: int, steps: int, on_start=None) -
     }
 
 
-def _sweep(call, cols: dict, calls: int) -> dict:
-    lat = []
-    call(cols)  # warm (first call after compile)
+def _sweeps(paths: dict, cols: dict, calls: int) -> dict:
+    """The sweep load on each of ``paths`` (name -> call), their calls interleaved, so
+    that every path sees the same spells of this machine's varying speed."""
+    lat: dict = {name: [] for name in paths}
+    for call in paths.values():
+        call(cols)  # warm (first call after compile)
     for _ in range(calls):
-        t0 = time.perf_counter()
-        call(cols)
-        lat.append(time.perf_counter() - t0)
+        for name, call in paths.items():
+            t0 = time.perf_counter()
+            call(cols)
+            lat[name].append(time.perf_counter() - t0)
     n = len(cols["k"])
     return {
-        "cand_per_s": n / statistics.mean(lat),
-        "p50": _pct(lat, 50),
-        "p99": _pct(lat, 99),
-        "min_s": min(lat),
+        name: {
+            "cand_per_s": n / statistics.mean(v),
+            "p50": _pct(v, 50),
+            "p99": _pct(v, 99),
+            "min_s": min(v),
+        }
+        for name, v in lat.items()
     }
 
 
@@ -303,8 +312,6 @@ def main(argv=None) -> int:
         )
     )
 
-    sweep_inproc = _sweep(inproc, sweep_cols, args.sweep_calls)
-
     for label, cfg in (
         ("server, batching on", cfg_on),
         ("server, batching off", cfg_off),
@@ -328,12 +335,11 @@ def main(argv=None) -> int:
         grpo["batches"] = srv.batcher.take_stats()  # the timed steps' evaluate calls
         rows.append((grpo_label, label, grpo))
         if cfg.batching:
-            rows.append((sweep_label, "in-process", sweep_inproc))
             sweep_client = RewardClient(srv.address, timeout=3600)
-            sweep_call = lambda c, _c=sweep_client: _c.score(**c)  # noqa: E731
-            rows.append(
-                (sweep_label, label, _sweep(sweep_call, sweep_cols, args.sweep_calls))
-            )
+            sweep = _sweeps({"in-process": inproc,
+                             label: lambda c, _c=sweep_client: _c.score(**c)},
+                            sweep_cols, args.sweep_calls)
+            rows += [(sweep_label, path, r) for path, r in sweep.items()]
             sweep_client.close()
         for c in clients:
             c.close()
@@ -353,6 +359,7 @@ def main(argv=None) -> int:
     on = by[(grpo_label, "server, batching on")]
     off = by[(grpo_label, "server, batching off")]
     wire_sweep = by[(sweep_label, "server, batching on")]
+    sweep_inproc = by[(sweep_label, "in-process")]
     overhead = wire_sweep["min_s"] / sweep_inproc["min_s"] - 1.0
     print()
     print(
