@@ -10,8 +10,9 @@ micro-batching on and off, measured in one run so the ratios are comparable:
 The servers run in this process on loopback ports (so they share the compiled lane
 buckets with the in-process baseline); client threads and servers therefore share the
 GIL, which makes the wire numbers slightly pessimistic. The sweep's in-process and
-server calls alternate, so the wire overhead compares calls made in the same spells of
-this machine's varying speed. Compile time is reported apart from run time. Speed is
+server calls alternate, and the wire overhead is the median ratio of each server call
+to the in-process call just before it, which cancels most of this machine's speed
+swings. Compile time is reported apart from run time. Speed is
 printed, never asserted.
 
 Below the table, one line per server says where a GRPO step's time goes, from the
@@ -79,7 +80,7 @@ def _args(argv=None) -> argparse.Namespace:
         "--sweep-items", type=int, default=4096, help="items per call of the sweep load"
     )
     p.add_argument(
-        "--sweep-calls", type=int, default=3, help="calls measured per sweep row"
+        "--sweep-calls", type=int, default=5, help="calls measured per sweep row"
     )
     p.add_argument(
         "--max-wait-ms",
@@ -217,12 +218,15 @@ def _sweeps(paths: dict, cols: dict, calls: int) -> dict:
             call(cols)
             lat[name].append(time.perf_counter() - t0)
     n = len(cols["k"])
+    first = next(iter(lat.values()))
     return {
         name: {
             "cand_per_s": n / statistics.mean(v),
             "p50": _pct(v, 50),
             "p99": _pct(v, 99),
             "min_s": min(v),
+            # Each call against the first path's call of the same round.
+            "paired_ratio": statistics.median(a / b for a, b in zip(v, first)),
         }
         for name, v in lat.items()
     }
@@ -359,14 +363,14 @@ def main(argv=None) -> int:
     on = by[(grpo_label, "server, batching on")]
     off = by[(grpo_label, "server, batching off")]
     wire_sweep = by[(sweep_label, "server, batching on")]
-    sweep_inproc = by[(sweep_label, "in-process")]
-    overhead = wire_sweep["min_s"] / sweep_inproc["min_s"] - 1.0
+    overhead = wire_sweep["paired_ratio"] - 1.0
     print()
     print(
         f"micro-batching speed-up (GRPO-shaped, on / off): {on['cand_per_s'] / off['cand_per_s']:.2f}x  (target >= 4x)"
     )
     print(
-        f"wire overhead, {args.sweep_items}-item calls (best of {args.sweep_calls}): {100 * overhead:.1f} %  (target <= 20 %)"
+        f"wire overhead, {args.sweep_items}-item calls (median of {args.sweep_calls} server calls, "
+        f"each against the in-process call just before it): {100 * overhead:.1f} %  (target <= 20 %)"
     )
     print(
         f"p99 of one {args.clients * args.candidates}-candidate training step (batching on): "
