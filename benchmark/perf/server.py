@@ -73,7 +73,7 @@ def _args(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--steps",
         type=int,
-        default=20,
+        default=50,
         help="training steps measured per GRPO-shaped row",
     )
     p.add_argument(
