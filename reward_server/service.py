@@ -108,9 +108,8 @@ def evaluate_and_encode(
     coalesced columns, plus every row's ScoreResult encoded once for the whole batch
     (``ENCODED_ROWS``). The batcher slices it per request like any other column, so a
     Score request's response is only its rows joined. Encoding five 16-row responses
-    one by one took 2.3x as long as one 80-row encoding (1.65 against 0.73 ms, with
-    raw completions), and that time sits between a training step's simulation and its
-    replies."""
+    one by one took 3.7x as long as one 80-row encoding (0.65 against 0.17 ms), and
+    that time sits between a training step's simulation and its replies."""
     out = dict(evaluate_columns(columns, config))
     group_id = columns["group_id"]  # None on the rows of Simulate requests
     if any(g is not None for g in group_id):
