@@ -352,10 +352,11 @@ def _check_count(n: int, limits: Limits) -> None:
 
 
 class _Rows:
-    """The fields of a request's items, read in one pass (NumPy columns and lists).
+    """The process and gains fields of a request's items, filled in one pass over them
+    (``gains``: a ScoreItem's current gains, a SimulateItem's gains).
 
-    Reading each item once, keeping its sub-messages in locals, took about 60 % of the
-    time of one pass per field (4,096 items: 7.2 against 11.5 ms): upb's attribute
+    Reading each item once, keeping its sub-messages in locals, decodes a 4,096-item
+    ScoreRequest in 8.0 ms against 11.2 ms for one pass per field: upb's attribute
     access is the cost, and every pass paid it again for the same sub-messages.
     """
 
