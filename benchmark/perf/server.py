@@ -12,8 +12,7 @@ buckets with the in-process baseline); client threads and servers therefore shar
 GIL, which makes the wire numbers slightly pessimistic. The sweep's in-process and
 server calls alternate, and the wire overhead is the median ratio of each server call
 to the in-process call just before it, which cancels most of this machine's speed
-swings. Compile time is reported apart from run time. Speed is
-printed, never asserted.
+swings. Compile time is reported apart from run time. Speed is printed, never asserted.
 
 Below the table, one line per server says where a GRPO step's time goes, from the
 batcher's own counters over the timed steps: evaluate calls per step, rows per call, and
@@ -224,7 +223,6 @@ def _sweeps(paths: dict, cols: dict, calls: int) -> dict:
             "cand_per_s": n / statistics.mean(v),
             "p50": _pct(v, 50),
             "p99": _pct(v, 99),
-            "min_s": min(v),
             # Each call against the first path's call of the same round.
             "paired_ratio": statistics.median(a / b for a, b in zip(v, first)),
         }
