@@ -461,13 +461,14 @@ def columns_from_score_request(
     for i, it in enumerate(items):
         rows.read_process(i, it)
         c = it.current
-        cur["kp"][i], cur["ki"][i], cur["kd"][i] = c.kp, c.ki, c.kd
+        cur_i = c.kp, c.ki, c.kd
+        cur["kp"][i], cur["ki"][i], cur["kd"][i] = cur_i
         which = it.WhichOneof("candidate")
         if which == "gains":
             g = it.gains
             kp[i], ki[i], kd[i] = g.kp, g.ki, g.kd
         else:
-            kp[i], ki[i], kd[i] = cur["kp"][i], cur["ki"][i], cur["kd"][i]
+            kp[i], ki[i], kd[i] = cur_i
             if which == "completion":
                 text = it.completion
                 completion[i], truncated[i] = text.text, text.truncated
