@@ -49,6 +49,17 @@ RESULT_COLUMNS = (
 OUTPUT_COLUMNS = INPUT_COLUMNS + RESULT_COLUMNS
 
 
+# Default lane buckets. A CPU wants blocks whose delay buffers fit in L2 (see
+# EvalConfig.lane_buckets). An accelerator wants a block to fill it: every scan
+# iteration costs a few kernel launches whatever the lane count, so its lanes are
+# nearly free up to tens of thousands. (Not measured here: no accelerator was at hand.)
+CPU_LANE_BUCKETS = (16, 64, 256)
+ACCELERATOR_LANE_BUCKETS = (16, 256, 4096, 65536)
+# Largest block of recorded samples (y, u, e of every lane and step) a kernel that keeps
+# trajectories may produce; larger lane buckets are not used for those kernels.
+RECORDED_BLOCK_BYTES = 4 << 30
+
+
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
     """Everything that fixes an evaluation's numbers and its compiled shapes.
@@ -58,10 +69,13 @@ class EvalConfig:
       criteria: acceptance criteria and S1 feature settings.
       dtype: "float64" (default; needs ``jax_enable_x64``) or "float32".
       lane_buckets: lane counts that kernels are compiled for; a batch is padded to
-        the next bucket, larger batches run in blocks of the largest. On a CPU the
-        delay buffers of a block should stay in each core's L2 cache (16 KB per lane
-        at max_theta = 200 s): blocks of 256 lanes (128 per core, 2 MB of buffer)
-        ran as fast as 512 and 12 % faster than one block of 4,096.
+        the next bucket, larger batches run in blocks of the largest. None (default):
+        ``CPU_LANE_BUCKETS`` on a CPU, ``ACCELERATOR_LANE_BUCKETS`` elsewhere (see
+        :attr:`buckets`). On a CPU the delay buffers of a block should stay in each
+        core's L2 cache (16 KB per lane at max_theta = 200 s): blocks of 256 lanes
+        (128 per core, 2 MB of buffer) ran as fast as 512 and 12 % faster than one
+        block of 4,096. Blocks that keep trajectories (``features``,
+        ``sample_interval``) are limited to ``RECORDED_BLOCK_BYTES`` of samples.
       max_theta: largest dead time in s to accept; fixes the delay-buffer length, so
         that ``warmup`` compiles every kernel a server will ever need. None sizes the
         buffer from each batch (rounded up to a power of two).
@@ -72,25 +86,32 @@ class EvalConfig:
         statistics computed from 1-second curves. Implies the trajectory path.
       n_grid, n_bisect: phase-margin grid points and bisection steps (S20).
       shard: split blocks over all local devices.
+      unroll_steps: write a chunk's steps as straight-line code instead of a loop
+        (same results; see ``jaxsim.kernel.chunk_step``). None (default): unrolled on
+        accelerators, a loop on a CPU (see :attr:`unroll`).
     """
 
     sim: SimConfig = SimConfig()
     criteria: Criteria = Criteria()
     dtype: str = "float64"
-    lane_buckets: tuple[int, ...] = (16, 64, 256)
+    lane_buckets: tuple[int, ...] | None = None
     max_theta: float | None = None
     features: bool = True
     sample_interval: float | None = None
     n_grid: int = 2048
     n_bisect: int = 64
     shard: bool = True
+    unroll_steps: bool | None = None
 
     def __post_init__(self) -> None:
         if self.dtype not in ("float64", "float32"):
             raise ValueError(f"EvalConfig.dtype must be 'float64' or 'float32', got {self.dtype!r}")
-        if not self.lane_buckets or any(int(b) < 1 for b in self.lane_buckets):
-            raise ValueError(f"EvalConfig.lane_buckets must be positive, got {self.lane_buckets!r}")
-        object.__setattr__(self, "lane_buckets", tuple(sorted(int(b) for b in self.lane_buckets)))
+        if self.lane_buckets is not None:
+            if not self.lane_buckets or any(int(b) < 1 for b in self.lane_buckets):
+                raise ValueError(
+                    f"EvalConfig.lane_buckets must be positive, got {self.lane_buckets!r}")
+            object.__setattr__(self, "lane_buckets",
+                               tuple(sorted(int(b) for b in self.lane_buckets)))
         if self.max_theta is not None and not (np.isfinite(self.max_theta) and self.max_theta >= 0):
             raise ValueError(f"EvalConfig.max_theta must be finite and >= 0, got {self.max_theta!r}")
         if self.sample_interval is not None:
@@ -99,6 +120,22 @@ class EvalConfig:
                 raise ValueError(
                     f"EvalConfig.sample_interval must be a multiple of dt = {self.sim.dt}, "
                     f"got {self.sample_interval!r}")
+
+    @property
+    def buckets(self) -> tuple[int, ...]:
+        """The lane buckets in use: ``lane_buckets``, or the default of the platform
+        JAX runs on (asked only here, so constructing a config starts no backend)."""
+        if self.lane_buckets is not None:
+            return self.lane_buckets
+        return CPU_LANE_BUCKETS if jax.default_backend() == "cpu" else ACCELERATOR_LANE_BUCKETS
+
+    @property
+    def unroll(self) -> bool:
+        """Whether the kernels unroll a chunk's steps (``unroll_steps`` or the platform's
+        default)."""
+        if self.unroll_steps is not None:
+            return bool(self.unroll_steps)
+        return jax.default_backend() != "cpu"
 
     @property
     def stride(self) -> int:
@@ -242,7 +279,8 @@ def _kernel_configs(lag: np.ndarray, config: EvalConfig):
         else:
             max_lag = int(lag[idx].max())
         cfg = _sim.KernelConfig(config.sim, config.criteria, chunk=int(c),
-                                buffer_len=_sim.buffer_length(max_lag, int(c)))
+                                buffer_len=_sim.buffer_length(max_lag, int(c)),
+                                unroll=config.unroll)
         groups.append((cfg, idx))
     return groups
 
@@ -259,6 +297,18 @@ def _mode(config: EvalConfig) -> str:
     return "features" if config.features else "score"
 
 
+def _mode_buckets(config: EvalConfig, mode: str) -> tuple[int, ...]:
+    """The lane buckets of ``mode``'s kernel: all of them for scoring; for kernels that
+    record every sample, those whose samples fit in RECORDED_BLOCK_BYTES (at least the
+    smallest bucket)."""
+    buckets = config.buckets
+    if mode == "score":
+        return buckets
+    per_lane = config.sim.n_samples * np.dtype(config.dtype).itemsize * len(_sim.ChunkSamples._fields)
+    fit = tuple(b for b in buckets if b * per_lane <= RECORDED_BLOCK_BYTES)
+    return fit or buckets[:1]
+
+
 def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, mode: str, on_block=None):
     """Run one kernel (see ``_mode``) over all lanes; yields (idx, output)."""
     lag = _sim.delay_lag(plants.theta, config.sim)
@@ -268,14 +318,15 @@ def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, mode: str, 
                          f"EvalConfig.max_theta = {config.max_theta!r}")
     n_dev = len(_devices(config))
     dtype = config.jnp_dtype
+    buckets = _mode_buckets(config, mode)
 
     def launched():
         for cfg, group in _kernel_configs(lag, config):
             # Lanes sorted by delay: neighbouring lanes then read nearby rows of the
             # time-major ring buffer, so one cache line serves several of them.
             group = group[np.argsort(lag[group], kind="stable")]
-            for idx in _blocks(group, config.lane_buckets):
-                block_dev, size = _block_shape(_bucket(len(idx), config.lane_buckets), n_dev)
+            for idx in _blocks(group, buckets):
+                block_dev, size = _block_shape(_bucket(len(idx), buckets), n_dev)
                 coeffs = _sim.lane_coeffs(_padded(plants, idx, size), _padded(gains, idx, size),
                                           config.sim, dtype)
                 yield idx, _executable(cfg, block_dev, mode, coeffs)(coeffs)  # asynchronous
@@ -390,8 +441,8 @@ def _launch_stability(plants: PlantBatch, gains: Gains, config: EvalConfig):
     n_dev = len(_devices(config))
     dtype = config.jnp_dtype
     launched = []
-    for idx in _blocks(np.arange(plants.k.shape[0]), config.lane_buckets):
-        block_dev, size = _block_shape(_bucket(len(idx), config.lane_buckets), n_dev)
+    for idx in _blocks(np.arange(plants.k.shape[0]), config.buckets):
+        block_dev, size = _block_shape(_bucket(len(idx), config.buckets), n_dev)
         args = tuple(np.asarray(a, np.float64).astype(dtype)
                      for a in (*_padded(plants, idx, size), *_padded(gains, idx, size)))
         launched.append((idx, _stability_fn(config.n_grid, config.n_bisect, block_dev)(args)))
@@ -547,7 +598,7 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
         routh_stable=np.asarray(routh), phase_margin_deg=f(marg.phase_margin_deg),
         kp_ref=f(refs[0]), ki_ref=f(refs[1]), kd_ref=f(refs[2]),
         sim_time=f(np.full(n, config.sim.sim_time)))
-    rb = _bucketed(lambda x: _reward.score(x, config.criteria), inputs, n, config.lane_buckets)
+    rb = _bucketed(lambda x: _reward.score(x, config.criteria), inputs, n, config.buckets)
     reasons = np.array([_reward.FAILURE_REASONS[int(c)] for c in rb.failure_code], dtype=object)
     for err in row_errors:
         reasons[err.row] = f"invalid_input: column {err.column!r}: {err.message}"
@@ -647,10 +698,11 @@ def warmup(config: EvalConfig = EvalConfig()) -> None:
     n_dev = len(_devices(config))
     mode = _mode(config)
     dtype = config.jnp_dtype
-    for count in config.lane_buckets:
+    sim_buckets = _mode_buckets(config, mode)
+    for count in config.buckets:
         block_dev, size = _block_shape(count, n_dev)
         ones = np.ones(size)
-        for lag in lags:
+        for lag in (lags if count in sim_buckets else ()):
             theta = np.full(size, min(config.max_theta, lag * dt))
             plants = PlantBatch(ones, ones * 10.0, ones * 5.0, theta)
             gains = Gains(ones, ones * 0.01, ones)
@@ -667,7 +719,7 @@ def warmup(config: EvalConfig = EvalConfig()) -> None:
             settling_time=f(ones * 10.0), iae=f(ones), prev_iae=f(ones), routh_stable=jnp.ones(count, bool),
             phase_margin_deg=f(ones * 60.0), kp_ref=f(ones), ki_ref=f(ones), kd_ref=f(ones),
             sim_time=f(ones * config.sim.sim_time))
-        _bucketed(lambda x: _reward.score(x, config.criteria), inputs, count, config.lane_buckets)
+        _bucketed(lambda x: _reward.score(x, config.criteria), inputs, count, config.buckets)
 
 
 class TrajectoryResult(NamedTuple):

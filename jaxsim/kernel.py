@@ -43,11 +43,17 @@ design. A scan runs fast only when XLA compiles the whole loop into one function
 (``jaxsim.host`` lifts the size limit for that); otherwise each fused loop of the
 body is dispatched on every iteration. And an unrolled chain of steps is re-evaluated
 by every fused loop that consumes it, so the chunk's steps are a loop that writes each
-sample once. Chunks of 8 and blocks of 128 lanes per core (buffers in L2) are the
-best trade-off measured; a lane-major buffer (one contiguous slice per lane instead
-of a gather), a skewed buffer (per-lane scatter on write), a buffer tiled by 8 steps
-per lane (each window within two cache lines) and a gather from the flattened buffer
-were no faster or slower.
+sample once (``KernelConfig.unroll`` keeps the straight-line form for accelerators,
+where each fused loop is a kernel launch). Chunks of 8 and blocks of 128 lanes per
+core (buffers in L2) are the best trade-off measured; a lane-major buffer (one
+contiguous slice per lane instead of a gather), a skewed buffer (per-lane scatter on
+write), a buffer tiled by 8 steps per lane (each window within two cache lines), a
+gather from the flattened buffer, and a gather of whole 8-lane vectors (lanes sorted
+by delay, each vector's window read from its largest lag, the smaller lags shifted
+into place by selects) were no faster or slower: XLA:CPU emits the vector gather as
+scalar loads too. XLA:CPU's multi-output fusion (``xla_cpu_use_multi_output_fusion``)
+made the scoring kernel 3x slower, and carrying the loop state as one stacked array
+made the chunk step 3x slower.
 """
 
 from __future__ import annotations
@@ -75,6 +81,7 @@ class KernelConfig:
     criteria: Criteria
     chunk: int  # steps per scan iteration, <= max(L, 1) of every lane
     buffer_len: int  # ring buffer length, > max L, a power of two, multiple of chunk
+    unroll: bool = False  # the chunk's steps as straight-line code instead of a loop
 
     def __post_init__(self) -> None:
         if self.chunk < 1 or self.buffer_len % self.chunk:
@@ -187,40 +194,58 @@ def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype) -> Lane
     )
 
 
-def chunk_step(c: LaneCoeffs, s: LoopState, ud, sim: SimConfig):
+def _checked_step(c: LaneCoeffs, x1, integral, alive, y_keep, u_keep, ud, sim: SimConfig):
+    """One step of :func:`step` with the validity check and the freeze of S2."""
+    # y_keep is y while the lane is valid; a dead lane's state is never read.
+    x1, y, integral, u = step(c, x1, y_keep, integral, y_keep, ud, sim)
+    # |y| <= bound is False for NaN; |u| < inf is False for NaN and ±inf.
+    alive = alive & (jnp.abs(y) <= sim.y_bound) & (jnp.abs(u) < jnp.inf)
+    return x1, integral, alive, jnp.where(alive, y, y_keep), jnp.where(alive, u, u_keep)
+
+
+def chunk_step(c: LaneCoeffs, s: LoopState, ud, sim: SimConfig, unroll: bool = False):
     """Advance the loop over one chunk given its delayed inputs ``ud`` [length, lanes].
 
-    The steps run as a short loop over a small state (x1, y, ∫e). Each step checks
-    validity and writes its samples into the chunk's [length, lanes] arrays: a lane
-    whose y or u first fails at step j keeps the samples of step j-1 from then on
-    (those from before the chunk if it failed at its first step, or earlier). The
-    plant and PID state of a dead lane run on unchecked: nothing reads them but its
-    own frozen samples. Returns the new state and the chunk's samples (the one step
-    function of both the scoring and the trajectory path).
+    The steps run over a small state (x1, y, ∫e). Each step checks validity and
+    writes its samples into the chunk's [length, lanes] arrays: a lane whose y or u
+    first fails at step j keeps the samples of step j-1 from then on (those from
+    before the chunk if it failed at its first step, or earlier). The plant and PID
+    state of a dead lane run on unchecked: nothing reads them but its own frozen
+    samples. Returns the new state and the chunk's samples (the one step function of
+    both the scoring and the trajectory path).
+
+    ``unroll`` writes the steps as straight-line code rather than a loop: the same
+    operations in the same order. On a CPU the loop is faster (see below); on a GPU
+    the loop's every step is several kernel launches, while the unrolled chain fuses
+    into a few kernels per chunk.
     """
     dtype = s.y.dtype
     r = jnp.asarray(sim.setpoint, dtype)
+    if unroll:
+        x1, integral, alive, y_keep, u_keep = s.x1, s.integral, s.alive, s.y, s.u
+        ys, us = [], []
+        for j in range(ud.shape[0]):
+            x1, integral, alive, y_keep, u_keep = _checked_step(
+                c, x1, integral, alive, y_keep, u_keep, ud[j], sim)
+            ys.append(y_keep)
+            us.append(u_keep)
+        y_all, u_all = jnp.stack(ys), jnp.stack(us)
+    else:
+        def one(j, carry):
+            *st, y_all, u_all = carry
+            x1, integral, alive, y_keep, u_keep = _checked_step(c, *st, ud[j], sim)
+            y_all = jax.lax.dynamic_update_index_in_dim(y_all, y_keep, j, 0)
+            u_all = jax.lax.dynamic_update_index_in_dim(u_all, u_keep, j, 0)
+            return x1, integral, alive, y_keep, u_keep, y_all, u_all
 
-    def one(j, carry):
-        x1, integral, alive, y_keep, u_keep, y_all, u_all = carry
-        # y_keep is y while the lane is valid; a dead lane's state is never read.
-        x1, y, integral, u = step(c, x1, y_keep, integral, y_keep, ud[j], sim)
-        # |y| <= bound is False for NaN; |u| < inf is False for NaN and ±inf.
-        alive = alive & (jnp.abs(y) <= sim.y_bound) & (jnp.abs(u) < jnp.inf)
-        y_keep = jnp.where(alive, y, y_keep)
-        u_keep = jnp.where(alive, u, u_keep)
-        y_all = jax.lax.dynamic_update_index_in_dim(y_all, y_keep, j, 0)
-        u_all = jax.lax.dynamic_update_index_in_dim(u_all, u_keep, j, 0)
-        return x1, integral, alive, y_keep, u_keep, y_all, u_all
-
-    # A loop, not unrolled code: every consumer of an unrolled chain (the stacked
-    # samples, each S1 sum, the state) became its own fused loop that re-evaluated
-    # the chain up to its step, about 36 step evaluations per chunk of 8 for the
-    # stack alone. The loop writes each step's samples once; with XLA:CPU compiling
-    # whole loops (jaxsim.host) it costs no dispatch.
-    x1, integral, alive, y_keep, u_keep, y_all, u_all = jax.lax.fori_loop(
-        0, ud.shape[0], one,
-        (s.x1, s.integral, s.alive, s.y, s.u, jnp.zeros_like(ud), jnp.zeros_like(ud)))
+        # A loop, not unrolled code, on a CPU: every consumer of an unrolled chain
+        # (the stacked samples, each S1 sum, the state) became its own fused loop
+        # that re-evaluated the chain up to its step, about 36 step evaluations per
+        # chunk of 8 for the stack alone. The loop writes each step's samples once;
+        # with XLA:CPU compiling whole loops (jaxsim.host) it costs no dispatch.
+        x1, integral, alive, y_keep, u_keep, y_all, u_all = jax.lax.fori_loop(
+            0, ud.shape[0], one,
+            (s.x1, s.integral, s.alive, s.y, s.u, jnp.zeros_like(ud), jnp.zeros_like(ud)))
     samples = ChunkSamples(y_all, r - y_all, u_all)
     # The next chunk continues from the frozen y (the derivative term reads it).
     state = LoopState(x1=x1, y=y_keep, integral=integral, e=r - y_keep, u=u_keep, alive=alive)
@@ -310,7 +335,7 @@ def _advance(c, state, acc, buf, block, n0, length: int, cfg: KernelConfig):
     n = n0 + jnp.arange(length, dtype=jnp.int32)[:, None]
     ud = jnp.where(n >= c.lag + 1, c.w0 * block[:-1] + c.w1 * block[1:],
                    jnp.zeros_like(block[:-1]))
-    state, samples = chunk_step(c, state, ud, cfg.sim)
+    state, samples = chunk_step(c, state, ud, cfg.sim, unroll=cfg.unroll)
     if acc is not None:
         acc = _accumulate(acc, samples, n, c, cfg)
     buf = write_controls(buf, samples.u, n0, cfg)

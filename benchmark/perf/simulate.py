@@ -103,6 +103,12 @@ def _args(argv=None) -> argparse.Namespace:
     p.add_argument("--sim-time", type=float, default=4000.0, help="simulation horizon in s (paper: 4000)")
     p.add_argument("--n-samples", type=int, default=40001, help="samples per response (paper: 40001)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random processes and gains")
+    p.add_argument("--unroll-steps", choices=("auto", "yes", "no"), default="auto",
+                   help="EvalConfig.unroll_steps: a chunk's steps as straight-line code (yes) or "
+                        "a loop (no); auto: the platform's default (a loop on a CPU)")
+    p.add_argument("--lane-buckets", default=None,
+                   help="comma-separated EvalConfig.lane_buckets (default: the platform's, "
+                        "jaxsim.evaluate.CPU_LANE_BUCKETS or ACCELERATOR_LANE_BUCKETS)")
     p.add_argument("--out", default=None, help="also write the report (markdown) to this file")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
@@ -117,6 +123,13 @@ def _args(argv=None) -> argparse.Namespace:
             p.error(f"--lanes must be comma-separated integers, got {a.lanes!r}")
         if not a.lanes or min(a.lanes) < 1:
             p.error(f"--lanes must be positive, got {a.lanes!r}")
+    if a.lane_buckets is not None:
+        try:
+            a.lane_buckets = tuple(sorted(int(x) for x in a.lane_buckets.split(",") if x.strip()))
+        except ValueError:
+            p.error(f"--lane-buckets must be comma-separated integers, got {a.lane_buckets!r}")
+        if not a.lane_buckets or min(a.lane_buckets) < 1:
+            p.error(f"--lane-buckets must be positive, got {a.lane_buckets!r}")
     if a.scan_max_lanes is None:
         a.scan_max_lanes = 256 if a.quick else 4096
     if a.quick:
@@ -209,7 +222,10 @@ def _eval_config(args, dtype: str, features: bool):
     import jaxsim
 
     return jaxsim.EvalConfig(sim=jaxsim.SimConfig(sim_time=args.sim_time, n_samples=args.n_samples),
-                             dtype=dtype, features=features, max_theta=MAX_THETA)
+                             dtype=dtype, features=features, max_theta=MAX_THETA,
+                             lane_buckets=getattr(args, "lane_buckets", None),
+                             unroll_steps={"yes": True, "no": False}.get(
+                                 getattr(args, "unroll_steps", "auto")))
 
 
 def workload_fn(name: str, cases: Cases, args, dtype: str):
@@ -279,8 +295,8 @@ def delay_line_floor(config):
         lag = K.delay_lag(plants.theta, config.sim)
         order = np.argsort(lag, kind="stable")  # as evaluate sorts lanes by delay
         out = []
-        for idx in ev._blocks(order, config.lane_buckets):
-            block_dev, size = ev._block_shape(ev._bucket(len(idx), config.lane_buckets), n_dev)
+        for idx in ev._blocks(order, config.buckets):
+            block_dev, size = ev._block_shape(ev._bucket(len(idx), config.buckets), n_dev)
             c = K.lane_coeffs(ev._padded(plants, idx, size), ev._padded(gains, idx, size),
                               config.sim, config.jnp_dtype)
             out.append(np.asarray(jitted(block_dev)(c))[: len(idx)])
@@ -444,12 +460,12 @@ def timed(fn, repeats: int, slow_call: float):
     return first, times
 
 
-def bucket_of(lanes: int, n_dev: int) -> str:
-    """The compiled lane bucket a call of ``lanes`` lanes runs in (EvalConfig default buckets)."""
+def bucket_of(lanes: int, n_dev: int, lane_buckets=None) -> str:
+    """The compiled lane bucket a scoring call of ``lanes`` lanes runs in."""
     import jaxsim
 
     ev = sys.modules["jaxsim.evaluate"]
-    buckets = jaxsim.EvalConfig().lane_buckets
+    buckets = jaxsim.EvalConfig(lane_buckets=lane_buckets).buckets
     _, size = ev._block_shape(ev._bucket(lanes, buckets), n_dev)
     blocks = -(-lanes // buckets[-1]) if lanes > buckets[-1] else 1
     return f"{size}" if blocks == 1 else f"{blocks}x{size}"
@@ -494,7 +510,8 @@ def child_main(spec: dict) -> None:
 
 
 def run_child(workload: str, dtype: str, system: str, lanes: int, args) -> dict:
-    keep = {k: getattr(args, k) for k in ("sim_time", "n_samples", "seed")}
+    keep = {k: getattr(args, k) for k in ("sim_time", "n_samples", "seed", "lane_buckets",
+                                          "unroll_steps")}
     spec = {"workload": workload, "dtype": dtype, "system": system, "lanes": lanes,
             "repeats": args.big_repeats, "args": keep}
     proc = subprocess.run([sys.executable, "-m", "benchmark.perf.simulate", "--child", json.dumps(spec)],
@@ -553,13 +570,17 @@ def render(env: dict, args, rows: list[Row], numba_rows: dict, numba_info: dict,
            checks: list, load: tuple, wall: float) -> str:
     steps = args.n_samples - 1
     out = ["# jaxsim simulator throughput", ""]
-    out.append(f"- device: `{env['device_kind']}` ({env['platform']}, {env['devices']} host devices "
-               f"via XLA_FLAGS), CPU: {env['cpu']}, {env['cores']} cores")
+    where = "host devices via XLA_FLAGS" if env["platform"] == "cpu" else "devices"
+    out.append(f"- device: `{env['device_kind']}` ({env['platform']}, {env['devices']} {where}), "
+               f"CPU: {env['cpu']}, {env['cores']} cores")
     out.append(f"- XLA_FLAGS: `{env['xla_flags']}`")
     out.append(f"- versions: python {env['python']}, jax {env['jax']}, jaxlib {env['jaxlib']}, "
                f"numpy {env['numpy']}, scipy {env['scipy']}, numba {env['numba']}")
     out.append(f"- horizon {args.sim_time:g} s, {args.n_samples} samples ({steps} steps per "
                f"trajectory), EvalConfig(max_theta={MAX_THETA:g}), seed {args.seed}")
+    cfg = _eval_config(args, "float64", features=False)
+    out.append(f"- lane buckets {cfg.buckets} (larger calls run in blocks of the largest), "
+               f"chunk steps {'unrolled' if cfg.unroll else 'looped'} (EvalConfig.unroll_steps)")
     out.append(f"- load average (1/5/15 min) at start {load[0]}, at end {load[1]}; wall {wall:.0f} s")
     out.append(f"- repeats: first call timed apart, then up to {args.repeats} (1 when the first "
                f"call > {args.slow_call:g} s); {BIG}-lane rows: {args.big_repeats} call(s) in a "
@@ -684,7 +705,8 @@ def main(argv=None) -> int:
 
     def add(workload, system, dtype, lanes, first, times):
         # The per-step scan baseline is jitted per exact shape; numba has no buckets.
-        bucket = {"numba": "-", "scan": str(lanes)}.get(workload) or bucket_of(lanes, n_dev)
+        bucket = ({"numba": "-", "scan": str(lanes)}.get(workload)
+                  or bucket_of(lanes, n_dev, args.lane_buckets))
         row = Row(workload, system, dtype, lanes, first, times, bucket=bucket)
         key = (workload, dtype, bucket)
         if workload not in ("numba",) and key not in seen_buckets and system == SYSTEMS[0]:
@@ -773,7 +795,7 @@ def main(argv=None) -> int:
         for workload, dtype, system in args.big:
             res = run_child(workload, dtype, system, BIG, args)
             row = Row(workload, system, dtype, BIG, float("nan"), res["times"],
-                      bucket=bucket_of(BIG, n_dev), peak_rss_mb=res["peak_rss_mb"],
+                      bucket=bucket_of(BIG, n_dev, args.lane_buckets), peak_rss_mb=res["peak_rss_mb"],
                       rss_warm_mb=res["rss_after_warm_mb"], warm_s=res["warm_s"])
             rows.append(row)
             tqdm.write(f"{workload:6s} {system} {dtype} {BIG} lanes: {row.steady_min:.2f} s, "

@@ -391,3 +391,71 @@ def test_padding_to_vector_groups_does_not_change_results():
                                       jaxsim.Gains(*(a[i:i + 1] for a in gains)), cfg)
         for name in ("iae", "overshoot_pct", "settling_time", "control_rms", "y_final"):
             np.testing.assert_array_equal(getattr(batched, name)[i], getattr(one, name)[0], err_msg=name)
+
+
+# --------------------------------------------------------------------------- platforms
+
+
+UNROLLED = jaxsim.EvalConfig(sim=SIM, max_theta=50.0, unroll_steps=True)
+
+
+def test_unrolled_steps_match_reference(mixed):
+    """The accelerators' kernel (a chunk's steps as straight-line code) against the NumPy
+    loop: every delay class, the remainder chunk, divergent and non-finite lanes."""
+    cols, ref, looped = mixed
+    assert not CFG.unroll and UNROLLED.unroll  # the CPU default is the loop
+    unrolled = _traj(cols, UNROLLED)
+    _assert_same(unrolled, ref)
+    for name in ("y", "u", "e"):
+        np.testing.assert_allclose(getattr(unrolled, name), getattr(looped, name),
+                                   rtol=0, atol=ATOL64, err_msg=name)
+    sim = jaxsim.SimConfig(sim_time=200.3, n_samples=2004)  # partial last chunks
+    part = take_lanes(_special_lanes(), [2, 4, 5, 6, 7, 8, 9, 11, 12, 13])
+    _assert_same(_traj(part, jaxsim.EvalConfig(sim=sim, max_theta=50.0, unroll_steps=True)),
+                 reference_columns(part, sim_time=sim.sim_time, n_samples=sim.n_samples))
+
+
+def test_unrolled_scoring_matches_the_loop():
+    """Scoring-path metrics (the S1 sums in the scan) agree between the two step forms."""
+    plants, gains = _plants_gains(_special_lanes())
+    loop = jaxsim.simulate_metrics(plants, gains, jaxsim.EvalConfig(sim=SIM, max_theta=50.0,
+                                                                    features=False))
+    unrolled = jaxsim.simulate_metrics(plants, gains, jaxsim.EvalConfig(
+        sim=SIM, max_theta=50.0, features=False, unroll_steps=True))
+    for name in ("finite", "settled", "crossings", "settling_time", "t63"):
+        np.testing.assert_array_equal(getattr(unrolled, name), getattr(loop, name), err_msg=name)
+    for name in ("iae", "overshoot_pct", "sse_pct", "control_rms", "y_final"):
+        np.testing.assert_allclose(getattr(unrolled, name), getattr(loop, name), rtol=1e-12,
+                                   equal_nan=True, err_msg=name)
+
+
+def test_default_lane_buckets_follow_the_platform(monkeypatch):
+    ev = _evaluate
+    assert jaxsim.EvalConfig().lane_buckets is None
+    assert jaxsim.EvalConfig().buckets == ev.CPU_LANE_BUCKETS  # the tests run on a CPU
+    assert jaxsim.EvalConfig(lane_buckets=(64, 8)).buckets == (8, 64)
+    monkeypatch.setattr(ev.jax, "default_backend", lambda: "gpu")
+    assert jaxsim.EvalConfig().buckets == ev.ACCELERATOR_LANE_BUCKETS
+    assert jaxsim.EvalConfig().unroll and not jaxsim.EvalConfig(unroll_steps=False).unroll
+    with pytest.raises(ValueError, match="lane_buckets must be positive"):
+        jaxsim.EvalConfig(lane_buckets=(0, 16))
+
+
+def test_recording_kernels_keep_blocks_within_the_byte_budget(monkeypatch):
+    """Kernels that keep every sample skip lane buckets whose samples exceed
+    RECORDED_BLOCK_BYTES; the scoring kernel uses them all; results do not change."""
+    ev = _evaluate
+    per_lane = SIM.n_samples * 8 * 3  # y, u, e in float64
+    cfg = jaxsim.EvalConfig(sim=SIM, max_theta=50.0, lane_buckets=(4, 16, 64))
+    monkeypatch.setattr(ev, "RECORDED_BLOCK_BYTES", 16 * per_lane)
+    assert ev._mode_buckets(cfg, "features") == (4, 16)
+    assert ev._mode_buckets(cfg, "trajectory") == (4, 16)
+    assert ev._mode_buckets(cfg, "score") == (4, 16, 64)
+    monkeypatch.setattr(ev, "RECORDED_BLOCK_BYTES", 1)
+    assert ev._mode_buckets(cfg, "features") == (4,)  # at least the smallest bucket
+    cols = random_lanes(5, 40)
+    capped = _traj(cols, cfg)
+    monkeypatch.setattr(ev, "RECORDED_BLOCK_BYTES", 1 << 40)
+    whole = _traj(cols, cfg)
+    for name in ("y", "u", "e", "finite"):
+        np.testing.assert_array_equal(getattr(capped, name), getattr(whole, name))
