@@ -114,22 +114,18 @@ def _args(argv=None) -> argparse.Namespace:
     a = p.parse_args(argv)
     if a.repeats is None:
         a.repeats = 2 if a.quick else 3
-    if a.lanes is None:
-        a.lanes = QUICK_LANES if a.quick else LANES
-    else:
+    def counts(flag: str, text: str) -> tuple[int, ...]:
         try:
-            a.lanes = tuple(sorted(int(x) for x in a.lanes.split(",") if x.strip()))
+            values = tuple(sorted(int(x) for x in text.split(",") if x.strip()))
         except ValueError:
-            p.error(f"--lanes must be comma-separated integers, got {a.lanes!r}")
-        if not a.lanes or min(a.lanes) < 1:
-            p.error(f"--lanes must be positive, got {a.lanes!r}")
+            p.error(f"{flag} must be comma-separated integers, got {text!r}")
+        if not values or min(values) < 1:
+            p.error(f"{flag} must be positive, got {text!r}")
+        return values
+
+    a.lanes = (QUICK_LANES if a.quick else LANES) if a.lanes is None else counts("--lanes", a.lanes)
     if a.lane_buckets is not None:
-        try:
-            a.lane_buckets = tuple(sorted(int(x) for x in a.lane_buckets.split(",") if x.strip()))
-        except ValueError:
-            p.error(f"--lane-buckets must be comma-separated integers, got {a.lane_buckets!r}")
-        if not a.lane_buckets or min(a.lane_buckets) < 1:
-            p.error(f"--lane-buckets must be positive, got {a.lane_buckets!r}")
+        a.lane_buckets = counts("--lane-buckets", a.lane_buckets)
     if a.scan_max_lanes is None:
         a.scan_max_lanes = 256 if a.quick else 4096
     if a.quick:
