@@ -86,6 +86,10 @@ class EvalConfig:
         statistics computed from 1-second curves. Implies the trajectory path.
       n_grid, n_bisect: phase-margin grid points and bisection steps (S20).
       shard: split blocks over all local devices.
+      chunk_classes: the chunk lengths (steps per scan iteration) lanes are grouped
+        by; a lane runs in the largest class not above its delay in samples. Powers of
+        two, starting at 1. Longer chunks mean fewer scan iterations, which is what an
+        accelerator pays for; on a CPU chunks of 16 and 32 measured no faster than 8.
       unroll_steps: write a chunk's steps as straight-line code instead of a loop
         (same results; see ``jaxsim.kernel.chunk_step``). None (default): unrolled on
         accelerators, a loop on a CPU (see :attr:`unroll`).
@@ -101,6 +105,7 @@ class EvalConfig:
     n_grid: int = 2048
     n_bisect: int = 64
     shard: bool = True
+    chunk_classes: tuple[int, ...] = _sim.CHUNK_CLASSES
     unroll_steps: bool | None = None
 
     def __post_init__(self) -> None:
@@ -114,6 +119,11 @@ class EvalConfig:
                                tuple(sorted(int(b) for b in self.lane_buckets)))
         if self.max_theta is not None and not (np.isfinite(self.max_theta) and self.max_theta >= 0):
             raise ValueError(f"EvalConfig.max_theta must be finite and >= 0, got {self.max_theta!r}")
+        classes = tuple(sorted(int(c) for c in self.chunk_classes))
+        if not classes or classes[0] != 1 or any(c & (c - 1) for c in classes):
+            raise ValueError("EvalConfig.chunk_classes must be powers of two starting at 1, "
+                             f"got {self.chunk_classes!r}")
+        object.__setattr__(self, "chunk_classes", classes)
         if self.sample_interval is not None:
             stride = self.sample_interval / self.sim.dt
             if not (stride >= 1 and abs(stride - round(stride)) < 1e-9):
@@ -270,7 +280,7 @@ def _executable(cfg: _sim.KernelConfig, n_dev: int, mode: str, coeffs: _sim.Lane
 
 def _kernel_configs(lag: np.ndarray, config: EvalConfig):
     """Group lanes into (KernelConfig, lane indices) by chunk class and buffer size."""
-    chunk = _sim.chunk_class(lag)
+    chunk = _sim.chunk_class(lag, config.chunk_classes)
     groups = []
     for c in sorted(set(chunk.tolist())):
         idx = np.flatnonzero(chunk == c)
@@ -694,7 +704,7 @@ def warmup(config: EvalConfig = EvalConfig()) -> None:
         raise ValueError("warmup needs EvalConfig.max_theta (it fixes the delay buffer)")
     dt = config.sim.dt
     max_lag = int(_sim.delay_lag(np.array([config.max_theta]), config.sim)[0])
-    lags = sorted({c for c in _sim.CHUNK_CLASSES if c <= max(max_lag, 1)})
+    lags = sorted({c for c in config.chunk_classes if c <= max(max_lag, 1)})
     n_dev = len(_devices(config))
     mode = _mode(config)
     dtype = config.jnp_dtype

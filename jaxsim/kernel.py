@@ -417,11 +417,12 @@ def features_kernel(c: LaneCoeffs, cfg: KernelConfig):
 KERNELS = {"score": score_kernel, "features": features_kernel, "trajectory": trajectory_kernel}
 
 
-def chunk_class(lag: np.ndarray) -> np.ndarray:
-    """Largest chunk of CHUNK_CLASSES not exceeding max(L, 1), per lane."""
+def chunk_class(lag: np.ndarray, classes: tuple[int, ...] = CHUNK_CLASSES) -> np.ndarray:
+    """Largest chunk of ``classes`` (ascending, starting at 1) not exceeding max(L, 1),
+    per lane."""
     lag = np.maximum(np.asarray(lag), 1)
-    out = np.full(lag.shape, CHUNK_CLASSES[0])
-    for c in CHUNK_CLASSES:
+    out = np.full(lag.shape, classes[0])
+    for c in classes:
         out = np.where(lag >= c, c, out)
     return out
 

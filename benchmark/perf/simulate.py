@@ -106,6 +106,9 @@ def _args(argv=None) -> argparse.Namespace:
     p.add_argument("--unroll-steps", choices=("auto", "yes", "no"), default="auto",
                    help="EvalConfig.unroll_steps: a chunk's steps as straight-line code (yes) or "
                         "a loop (no); auto: the platform's default (a loop on a CPU)")
+    p.add_argument("--chunk-classes", default=None,
+                   help="comma-separated EvalConfig.chunk_classes, powers of two from 1 "
+                        "(default: jaxsim.kernel.CHUNK_CLASSES = 1,2,4,8)")
     p.add_argument("--lane-buckets", default=None,
                    help="comma-separated EvalConfig.lane_buckets (default: the platform's, "
                         "jaxsim.evaluate.CPU_LANE_BUCKETS or ACCELERATOR_LANE_BUCKETS)")
@@ -126,6 +129,10 @@ def _args(argv=None) -> argparse.Namespace:
     a.lanes = (QUICK_LANES if a.quick else LANES) if a.lanes is None else counts("--lanes", a.lanes)
     if a.lane_buckets is not None:
         a.lane_buckets = counts("--lane-buckets", a.lane_buckets)
+    if a.chunk_classes is not None:
+        a.chunk_classes = counts("--chunk-classes", a.chunk_classes)
+        if a.chunk_classes[0] != 1 or any(c & (c - 1) for c in a.chunk_classes):
+            p.error(f"--chunk-classes must be powers of two starting at 1, got {a.chunk_classes!r}")
     if a.scan_max_lanes is None:
         a.scan_max_lanes = 256 if a.quick else 4096
     if a.quick:
@@ -217,9 +224,11 @@ def make_cases(system: str, lanes: int, seed: int) -> Cases:
 def _eval_config(args, dtype: str, features: bool):
     import jaxsim
 
+    chunks = getattr(args, "chunk_classes", None)
     return jaxsim.EvalConfig(sim=jaxsim.SimConfig(sim_time=args.sim_time, n_samples=args.n_samples),
                              dtype=dtype, features=features, max_theta=MAX_THETA,
                              lane_buckets=getattr(args, "lane_buckets", None),
+                             **({"chunk_classes": tuple(chunks)} if chunks else {}),
                              unroll_steps={"yes": True, "no": False}.get(
                                  getattr(args, "unroll_steps", "auto")))
 
@@ -507,7 +516,7 @@ def child_main(spec: dict) -> None:
 
 def run_child(workload: str, dtype: str, system: str, lanes: int, args) -> dict:
     keep = {k: getattr(args, k) for k in ("sim_time", "n_samples", "seed", "lane_buckets",
-                                          "unroll_steps")}
+                                          "chunk_classes", "unroll_steps")}
     spec = {"workload": workload, "dtype": dtype, "system": system, "lanes": lanes,
             "repeats": args.big_repeats, "args": keep}
     proc = subprocess.run([sys.executable, "-m", "benchmark.perf.simulate", "--child", json.dumps(spec)],
@@ -576,7 +585,8 @@ def render(env: dict, args, rows: list[Row], numba_rows: dict, numba_info: dict,
                f"trajectory), EvalConfig(max_theta={MAX_THETA:g}), seed {args.seed}")
     cfg = _eval_config(args, "float64", features=False)
     out.append(f"- lane buckets {cfg.buckets} (larger calls run in blocks of the largest), "
-               f"chunk steps {'unrolled' if cfg.unroll else 'looped'} (EvalConfig.unroll_steps)")
+               f"chunk classes {cfg.chunk_classes}, chunk steps "
+               f"{'unrolled' if cfg.unroll else 'looped'} (EvalConfig.unroll_steps)")
     out.append(f"- load average (1/5/15 min) at start {load[0]}, at end {load[1]}; wall {wall:.0f} s")
     out.append(f"- repeats: first call timed apart, then up to {args.repeats} (1 when the first "
                f"call > {args.slow_call:g} s); {BIG}-lane rows: {args.big_repeats} call(s) in a "

@@ -459,3 +459,22 @@ def test_recording_kernels_keep_blocks_within_the_byte_budget(monkeypatch):
     whole = _traj(cols, cfg)
     for name in ("y", "u", "e", "finite"):
         np.testing.assert_array_equal(getattr(capped, name), getattr(whole, name))
+
+
+def test_longer_chunk_classes_match_reference(mixed):
+    """Chunks of 16 and 32 steps (fewer scan iterations, for accelerators), looped and
+    unrolled: the same trajectories as the NumPy loop; lanes whose delay is shorter
+    than a chunk fall back to the classes below."""
+    cols, ref, _ = mixed
+    lag = np.ceil(np.asarray(cols["theta"], float) / SIM.dt)
+    classes = (1, 2, 4, 8, 16, 32)
+    assert {16, 32} <= set(np.unique(jaxsim.kernel.chunk_class(lag, classes)).tolist())
+    for unroll in (False, True):
+        cfg = jaxsim.EvalConfig(sim=SIM, max_theta=50.0, chunk_classes=classes[::-1],
+                                unroll_steps=unroll)
+        assert cfg.chunk_classes == classes
+        _assert_same(_traj(cols, cfg), ref)
+    with pytest.raises(ValueError, match="chunk_classes must be powers of two starting at 1"):
+        jaxsim.EvalConfig(chunk_classes=(2, 4))
+    with pytest.raises(ValueError, match="chunk_classes must be powers of two starting at 1"):
+        jaxsim.EvalConfig(chunk_classes=(1, 6))
