@@ -52,7 +52,8 @@ OUTPUT_COLUMNS = INPUT_COLUMNS + RESULT_COLUMNS
 # Default lane buckets. A CPU wants blocks whose delay buffers fit in L2 (see
 # EvalConfig.lane_buckets). An accelerator wants a block to fill it: every scan
 # iteration costs a few kernel launches whatever the lane count, so its lanes are
-# nearly free up to tens of thousands. (Not measured here: no accelerator was at hand.)
+# nearly free up to tens of thousands. (Chosen from the kernel's structure; not yet
+# measured on an accelerator.)
 CPU_LANE_BUCKETS = (16, 64, 256)
 ACCELERATOR_LANE_BUCKETS = (16, 256, 4096, 65536)
 # Largest block of recorded samples (y, u, e of every lane and step) a kernel that keeps
