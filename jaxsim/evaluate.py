@@ -61,6 +61,11 @@ ACCELERATOR_LANE_BUCKETS = (16, 256, 4096, 65536)
 RECORDED_BLOCK_BYTES = 4 << 30
 
 
+def _on_cpu() -> bool:
+    """Whether JAX runs on a CPU (the platform the defaults of EvalConfig follow)."""
+    return jax.default_backend() == "cpu"
+
+
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
     """Everything that fixes an evaluation's numbers and its compiled shapes.
@@ -120,11 +125,8 @@ class EvalConfig:
                                tuple(sorted(int(b) for b in self.lane_buckets)))
         if self.max_theta is not None and not (np.isfinite(self.max_theta) and self.max_theta >= 0):
             raise ValueError(f"EvalConfig.max_theta must be finite and >= 0, got {self.max_theta!r}")
-        classes = tuple(sorted(int(c) for c in self.chunk_classes))
-        if not classes or classes[0] != 1 or any(c & (c - 1) for c in classes):
-            raise ValueError("EvalConfig.chunk_classes must be powers of two starting at 1, "
-                             f"got {self.chunk_classes!r}")
-        object.__setattr__(self, "chunk_classes", classes)
+        object.__setattr__(self, "chunk_classes", _sim.checked_chunk_classes(
+            self.chunk_classes, "EvalConfig.chunk_classes"))
         if self.sample_interval is not None:
             stride = self.sample_interval / self.sim.dt
             if not (stride >= 1 and abs(stride - round(stride)) < 1e-9):
@@ -138,7 +140,7 @@ class EvalConfig:
         JAX runs on (asked only here, so constructing a config starts no backend)."""
         if self.lane_buckets is not None:
             return self.lane_buckets
-        return CPU_LANE_BUCKETS if jax.default_backend() == "cpu" else ACCELERATOR_LANE_BUCKETS
+        return CPU_LANE_BUCKETS if _on_cpu() else ACCELERATOR_LANE_BUCKETS
 
     @property
     def unroll(self) -> bool:
@@ -146,7 +148,7 @@ class EvalConfig:
         default)."""
         if self.unroll_steps is not None:
             return bool(self.unroll_steps)
-        return jax.default_backend() != "cpu"
+        return not _on_cpu()
 
     @property
     def stride(self) -> int:
@@ -236,7 +238,7 @@ CPU_COMPILER_OPTIONS = {
 
 
 def _compiler_options() -> dict:
-    return CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else {}
+    return CPU_COMPILER_OPTIONS if _on_cpu() else {}
 
 
 def _lane_sharded(fn, n_dev: int):
@@ -348,7 +350,7 @@ def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, mode: str, 
         m = len(idx)
         res = jax.tree.map(lambda a: np.asarray(a)[:m], out)
         if on_block is not None:
-            on_block(len(idx))
+            on_block(m)
         yield idx, res
 
 
@@ -451,9 +453,10 @@ def _launch_stability(plants: PlantBatch, gains: Gains, config: EvalConfig):
     """
     n_dev = len(_devices(config))
     dtype = config.jnp_dtype
+    buckets = config.buckets
     launched = []
-    for idx in _blocks(np.arange(plants.k.shape[0]), config.buckets):
-        block_dev, size = _block_shape(_bucket(len(idx), config.buckets), n_dev)
+    for idx in _blocks(np.arange(plants.k.shape[0]), buckets):
+        block_dev, size = _block_shape(_bucket(len(idx), buckets), n_dev)
         args = tuple(np.asarray(a, np.float64).astype(dtype)
                      for a in (*_padded(plants, idx, size), *_padded(gains, idx, size)))
         launched.append((idx, _stability_fn(config.n_grid, config.n_bisect, block_dev)(args)))

@@ -53,7 +53,7 @@ by delay, each vector's window read from its largest lag, the smaller lags shift
 into place by selects) were no faster or slower: XLA:CPU emits the vector gather as
 scalar loads too. XLA:CPU's multi-output fusion (``xla_cpu_use_multi_output_fusion``)
 made the scoring kernel 3x slower, and carrying the loop state as one stacked array
-made the chunk step 3x slower.
+made the chunk step 3-5x slower.
 """
 
 from __future__ import annotations
@@ -415,6 +415,15 @@ def features_kernel(c: LaneCoeffs, cfg: KernelConfig):
 
 
 KERNELS = {"score": score_kernel, "features": features_kernel, "trajectory": trajectory_kernel}
+
+
+def checked_chunk_classes(classes, name: str = "chunk_classes") -> tuple[int, ...]:
+    """``classes`` as a sorted tuple, after checking they are powers of two starting at 1
+    (a chunk must divide the power-of-two ring buffer, and every lane fits chunk 1)."""
+    out = tuple(sorted(int(c) for c in classes))
+    if not out or out[0] != 1 or any(c & (c - 1) for c in out):
+        raise ValueError(f"{name} must be powers of two starting at 1, got {tuple(classes)!r}")
+    return out
 
 
 def chunk_class(lag: np.ndarray, classes: tuple[int, ...] = CHUNK_CLASSES) -> np.ndarray:

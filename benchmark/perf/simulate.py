@@ -130,9 +130,14 @@ def _args(argv=None) -> argparse.Namespace:
     if a.lane_buckets is not None:
         a.lane_buckets = counts("--lane-buckets", a.lane_buckets)
     if a.chunk_classes is not None:
-        a.chunk_classes = counts("--chunk-classes", a.chunk_classes)
-        if a.chunk_classes[0] != 1 or any(c & (c - 1) for c in a.chunk_classes):
-            p.error(f"--chunk-classes must be powers of two starting at 1, got {a.chunk_classes!r}")
+        # Imports JAX, but starts no backend (use_host_devices still works afterwards).
+        from jaxsim.kernel import checked_chunk_classes
+
+        try:
+            a.chunk_classes = checked_chunk_classes(counts("--chunk-classes", a.chunk_classes),
+                                                    "--chunk-classes")
+        except ValueError as exc:
+            p.error(str(exc))
     if a.scan_max_lanes is None:
         a.scan_max_lanes = 256 if a.quick else 4096
     if a.quick:
@@ -224,11 +229,11 @@ def make_cases(system: str, lanes: int, seed: int) -> Cases:
 def _eval_config(args, dtype: str, features: bool):
     import jaxsim
 
-    chunks = getattr(args, "chunk_classes", None)
     return jaxsim.EvalConfig(sim=jaxsim.SimConfig(sim_time=args.sim_time, n_samples=args.n_samples),
                              dtype=dtype, features=features, max_theta=MAX_THETA,
                              lane_buckets=getattr(args, "lane_buckets", None),
-                             **({"chunk_classes": tuple(chunks)} if chunks else {}),
+                             chunk_classes=getattr(args, "chunk_classes", None)
+                             or jaxsim.kernel.CHUNK_CLASSES,
                              unroll_steps={"yes": True, "no": False}.get(
                                  getattr(args, "unroll_steps", "auto")))
 
