@@ -14,13 +14,18 @@ non-finite or |y| exceeds the bound; its samples are then frozen at step n-1.
 
 Design. Write L = ceil(θ/dt) and f = L - θ/dt; for every n the
 delayed input is u_d[n] = (1-f) u[n-1-L] + f u[n-L] (zero while n-1 < L). So the
-delay is a constant integer lag plus a constant interpolation weight per lane. The
-scan advances ``chunk`` steps per iteration, with chunk <= max(L, 1): every delayed
-sample a chunk needs was written by an earlier chunk, so one gather reads them all
-and one contiguous slice writes the chunk's controls back into a ring buffer (the
-scan state; ``buffer_len`` > L, a multiple of ``chunk``). Inside the chunk a short
-loop runs the steps with precomputed coefficients (dt/τ, Kd/dt) and checks validity
-at each step; the S1 sums are then taken once per chunk over its samples. Lanes are
+delay is a constant integer lag plus a constant interpolation weight per lane, and
+the delay line can store the interpolated controls v[i] = (1-f) u[i-1] + f u[i]
+(v[i] = 0 for i <= 0) instead of the controls: then u_d[n] = v[n-L], one read per
+step, and the zero before the history exists is the buffer's initial zeros. (The
+same two products and sum, so the same rounding as interpolating at the read; a
+lane with θ = 0 is stored as L = 1, f = 1, v[0] = u[0].) The scan advances
+``chunk`` steps per iteration, with chunk <= L: every delayed sample a chunk needs
+was written by an earlier chunk, so one gather reads them all and one contiguous
+slice writes the chunk's v back into a ring buffer (the scan state;
+``buffer_len`` > L, a multiple of ``chunk``). Inside the chunk a short loop runs
+the steps with precomputed coefficients (dt/τ, Kd/dt) and checks validity at each
+step; the S1 sums are then taken once per chunk over its samples. Lanes are
 partitioned by chunk class and delay bucket by the caller (see ``evaluate``), so a
 new delay rarely means a new compile.
 
@@ -28,32 +33,34 @@ The same chunk step serves every path: ``score_kernel`` accumulates the S1
 quantities inside the scan (no [lanes, N] array), ``features_kernel`` also keeps y
 (for the peak features), ``trajectory_kernel`` stacks y, u and e.
 
-What costs time on a CPU (measured, benchmark/perf/simulate.py): the delay line
-alone (the gather of each chunk's window and the block write; its ``delay`` rows) is
-a third to a half of the scoring path, depending on the run: XLA:CPU emits the gather
-as scalar loads (its target options ask LLVM for no vector gathers on AVX-512 CPUs,
-and with the ISA capped at AVX2 LLVM scalarises them too), about five instructions
-per element, and each step of the chunk loop as nine fused loops over the lanes.
-Taking parts out of the kernel one at a time (4,096 lanes) put the S1 sums at about
-35 % (the crossing count alone about 12 %) and the plant and PID loop at about 25 %
-(half of that the validity checks). Keeping the sums per row of the chunk, keeping
-indices and counts in floating point, and judging validity once per chunk after the
-loop were each no faster or slower. Two things about XLA:CPU decide the rest of the
-design. A scan runs fast only when XLA compiles the whole loop into one function
-(``jaxsim.host`` lifts the size limit for that); otherwise each fused loop of the
-body is dispatched on every iteration. And an unrolled chain of steps is re-evaluated
-by every fused loop that consumes it, so the chunk's steps are a loop that writes each
-sample once (``KernelConfig.unroll`` keeps the straight-line form for accelerators,
-where each fused loop is a kernel launch). Chunks of 8 and blocks of 128 lanes per
-core (buffers in L2) are the best trade-off measured; a lane-major buffer (one
-contiguous slice per lane instead of a gather), a skewed buffer (per-lane scatter on
-write), a buffer tiled by 8 steps per lane (each window within two cache lines), a
-gather from the flattened buffer, and a gather of whole 8-lane vectors (lanes sorted
-by delay, each vector's window read from its largest lag, the smaller lags shifted
-into place by selects) were no faster or slower: XLA:CPU emits the vector gather as
-scalar loads too. XLA:CPU's multi-output fusion (``xla_cpu_use_multi_output_fusion``)
-made the scoring kernel 3x slower, and carrying the loop state as one stacked array
-made the chunk step 3-5x slower.
+What costs time on a CPU. A sampling profile of the compiled loop (one 128-lane
+block on one core, paper horizon) puts the chunk-step loop at 33 %, the gather of
+each chunk's window at 24 % and the S1 sums at about 30 % (nine small loops over the
+chunk's samples, 2-6 % each; the crossing count is the largest). XLA:CPU emits the
+gather as scalar loads (its target options ask LLVM for no vector gathers on AVX-512
+CPUs, and with the ISA capped at AVX2 LLVM scalarises them too), 45 instructions per
+8 elements, and the loop is load-bound: from a flattened buffer it takes 36 per 8
+but as long, and its write turned scalar. Each step of the chunk loop is nine fused
+loops over the lanes (about 50 instructions per 8-lane vector and step). Two things
+about XLA:CPU decide the rest of the design. A scan runs fast only when XLA compiles
+the whole loop into one function (``jaxsim.host`` lifts the size limit for that);
+otherwise each fused loop of the body is dispatched on every iteration. And an
+unrolled chain of steps is re-evaluated by every fused loop that consumes it, so the
+chunk's steps are a loop that writes each sample once (``KernelConfig.unroll`` keeps
+the straight-line form for accelerators, where each fused loop is a kernel launch);
+the loop writes over the previous chunk's sample arrays, carried in the scan state
+(filling new ones cost 4-5 %), and the chunks before the steady-state tail run in a
+scan of their own without the tail sum (2.5 %). Chunks of 8 and blocks of 128 lanes
+per core (buffers in L2) are the best trade-off measured. Measured no faster or
+slower: a lane-major buffer (one contiguous slice per lane instead of a gather), a
+skewed buffer (per-lane scatter on write), a buffer tiled by 8 steps per lane, a
+flattened buffer, pairs of samples per complex128 element (half the gathered
+elements; 0.78x), a gather of whole 8-lane vectors (XLA:CPU emits it as scalar loads
+too), sums kept per row of the chunk, indices and counts in floating point, pairwise
+(tree) sums over the chunk (1.02x, other rounding), validity judged once per chunk
+after the loop (0.62x: the freeze is a chain over the chunk's steps), the unrolled
+chunk with XLA:CPU's multi-output fusion (0.89x; that option makes the looped kernel
+3x slower), and the loop state as one stacked array (3-5x slower).
 """
 
 from __future__ import annotations
@@ -97,9 +104,10 @@ class LaneCoeffs(NamedTuple):
     a1: jax.Array  # [lanes], dt/τ1 (dt/T for FOPDT)
     a2: jax.Array  # [lanes], dt/τ2 (unused for FOPDT)
     sopdt: jax.Array  # [lanes], bool
-    w0: jax.Array  # [lanes], 1 - f, weight of u[n-1-L]
-    w1: jax.Array  # [lanes], f, weight of u[n-L]
-    lag: jax.Array  # [lanes], int32 L = ceil(θ/dt)
+    w0: jax.Array  # [lanes], 1 - f, weight of u[i-1] in v[i]
+    w1: jax.Array  # [lanes], f, weight of u[i] in v[i]
+    w_first: jax.Array  # [lanes], weight of u[0] in v[0]: 1 for θ = 0, 0 for θ > 0, NaN for no θ
+    lag: jax.Array  # [lanes], int32 L = ceil(θ/dt), at least 1
     kp: jax.Array  # [lanes]
     ki: jax.Array  # [lanes], 1/s
     kd_dt: jax.Array  # [lanes], Kd/dt
@@ -173,6 +181,11 @@ def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype) -> Lane
     delay = theta / dt
     lag = np.ceil(delay)
     frac = lag - delay  # weight of u[n-L]; 0 for an integer delay
+    # No delay: u_d[n] = u[n-1], stored as L = 1, f = 1 (v[i] = u[i], v[0] = u[0]).
+    # A non-finite θ keeps NaN weights (the lane is invalid from its first step).
+    w_first = np.where(np.isfinite(delay) & (delay > 0), 0.0, frac)
+    w_first = np.where(delay == 0, 1.0, w_first)
+    frac = np.where(delay == 0, 1.0, frac)
     tau2 = np.asarray(plants.tau2, np.float64)
     sopdt = tau2 > 0
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -189,7 +202,7 @@ def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype) -> Lane
     i32 = lambda a: np.where(np.isfinite(a), a, 0).astype(np.int32)
     return LaneCoeffs(
         k=f(plants.k), a1=f(a1), a2=f(a2), sopdt=np.asarray(sopdt),
-        w0=f(1.0 - frac), w1=f(frac), lag=i32(lag),
+        w0=f(1.0 - frac), w1=f(frac), w_first=f(w_first), lag=np.maximum(i32(lag), 1),
         kp=f(gains.kp), ki=f(gains.ki), kd_dt=f(kd_dt), k_theta=i32(k_theta),
     )
 
@@ -203,7 +216,8 @@ def _checked_step(c: LaneCoeffs, x1, integral, alive, y_keep, u_keep, ud, sim: S
     return x1, integral, alive, jnp.where(alive, y, y_keep), jnp.where(alive, u, u_keep)
 
 
-def chunk_step(c: LaneCoeffs, s: LoopState, ud, sim: SimConfig, unroll: bool = False):
+def chunk_step(c: LaneCoeffs, s: LoopState, ud, sim: SimConfig, unroll: bool = False,
+               out: tuple | None = None):
     """Advance the loop over one chunk given its delayed inputs ``ud`` [length, lanes].
 
     The steps run over a small state (x1, y, ∫e). Each step checks validity and
@@ -217,7 +231,9 @@ def chunk_step(c: LaneCoeffs, s: LoopState, ud, sim: SimConfig, unroll: bool = F
     ``unroll`` writes the steps as straight-line code rather than a loop: the same
     operations in the same order. On a CPU the loop is faster (see below); on a GPU
     the loop's every step is several kernel launches, while the unrolled chain fuses
-    into a few kernels per chunk.
+    into a few kernels per chunk. ``out``: arrays (y, u) [length, lanes] the loop
+    writes the samples into, whatever they hold (default: new zeros); passing the
+    previous chunk's saves filling two fresh arrays on every chunk.
     """
     dtype = s.y.dtype
     r = jnp.asarray(sim.setpoint, dtype)
@@ -243,17 +259,22 @@ def chunk_step(c: LaneCoeffs, s: LoopState, ud, sim: SimConfig, unroll: bool = F
         # that re-evaluated the chain up to its step, about 36 step evaluations per
         # chunk of 8 for the stack alone. The loop writes each step's samples once;
         # with XLA:CPU compiling whole loops (jaxsim.host) it costs no dispatch.
+        y_all, u_all = (jnp.zeros_like(ud), jnp.zeros_like(ud)) if out is None else out
         x1, integral, alive, y_keep, u_keep, y_all, u_all = jax.lax.fori_loop(
-            0, ud.shape[0], one,
-            (s.x1, s.integral, s.alive, s.y, s.u, jnp.zeros_like(ud), jnp.zeros_like(ud)))
+            0, ud.shape[0], one, (s.x1, s.integral, s.alive, s.y, s.u, y_all, u_all))
     samples = ChunkSamples(y_all, r - y_all, u_all)
     # The next chunk continues from the frozen y (the derivative term reads it).
     state = LoopState(x1=x1, y=y_keep, integral=integral, e=r - y_keep, u=u_keep, alive=alive)
     return state, samples
 
 
-def _accumulate(a: Accumulators, smp: ChunkSamples, n, c: LaneCoeffs, cfg: KernelConfig) -> Accumulators:
-    """Fold one chunk of samples (sample indices ``n`` [length, 1]) into the S1 sums."""
+def _accumulate(a: Accumulators, smp: ChunkSamples, n, c: LaneCoeffs, cfg: KernelConfig,
+                tail: bool = True) -> Accumulators:
+    """Fold one chunk of samples (sample indices ``n`` [length, 1]) into the S1 sums.
+
+    ``tail`` False: the chunk is known to lie before the steady-state tail (static),
+    so the tail sum is left alone.
+    """
     sim, crit = cfg.sim, cfg.criteria
     y, e, u = smp
     dtype = y.dtype
@@ -274,7 +295,7 @@ def _accumulate(a: Accumulators, smp: ChunkSamples, n, c: LaneCoeffs, cfg: Kerne
         abs_e=a.abs_e + jnp.sum(jnp.abs(e), axis=0),
         y_max=jnp.maximum(a.y_max, jnp.max(y, axis=0)),
         y_min=jnp.minimum(a.y_min, jnp.min(y, axis=0)),
-        tail=a.tail + jnp.sum(jnp.where(in_tail, y, jnp.zeros_like(y)), axis=0),
+        tail=(a.tail + jnp.sum(jnp.where(in_tail, y, jnp.zeros_like(y)), axis=0)) if tail else a.tail,
         u_sq=a.u_sq + jnp.sum(u * u, axis=0),
         last_outside=jnp.maximum(a.last_outside, jnp.max(jnp.where(outside, n, -1), axis=0)),
         crossings=crossings,
@@ -296,72 +317,100 @@ def _initial(c: LaneCoeffs, cfg: KernelConfig, dtype):
                        zero, jnp.full(lanes, -1, jnp.int32))
     acc = _accumulate(acc, ChunkSamples(zero[None], r[None], u0[None]),
                       jnp.zeros((1, 1), jnp.int32), c, cfg)
-    return state, acc, delay_buffer(u0, cfg)
+    return state, acc, delay_buffer(c.w_first * u0, cfg)
 
 
-# The delay line: a ring buffer of the control history, time-major. u[i] lives in
-# row (i - 1) mod B, so a chunk (starting at n0 = 1 + m*chunk) writes its controls as
-# one aligned block of whole rows, exactly as they come out of the chunk step, and
-# one gather reads a chunk's delayed window. (A lane-major buffer, where each
-# window is one contiguous slice per lane, measured no faster in the kernel.)
+# The delay line: a ring buffer of the interpolated controls, time-major. v[i] lives
+# in row (i - 1) mod B, so a chunk (starting at n0 = 1 + m*chunk) writes its v as one
+# aligned block of whole rows, and one gather reads a chunk's delayed window
+# v[n0-L .. n0-L+chunk-1]. (A lane-major buffer, where each window is one
+# contiguous slice per lane, measured slower in the kernel.)
 
-def delay_buffer(u0, cfg: KernelConfig):
-    """The buffer holding u[0] = ``u0`` [lanes]: [buffer_len, lanes]."""
-    return jnp.zeros((cfg.buffer_len,) + u0.shape, u0.dtype).at[cfg.buffer_len - 1].set(u0)
+def delay_buffer(v0, cfg: KernelConfig):
+    """The buffer holding v[0] = ``v0`` [lanes] (zeros elsewhere): [buffer_len, lanes]."""
+    return jnp.zeros((cfg.buffer_len,) + v0.shape, v0.dtype).at[cfg.buffer_len - 1].set(v0)
 
 
-def write_controls(buf, u, n0, cfg: KernelConfig):
-    """Store u [length, lanes], the controls of samples n0 .. n0+length-1."""
-    return jax.lax.dynamic_update_slice_in_dim(buf, u, jnp.mod(n0 - 1, cfg.buffer_len), axis=0)
+def interpolated_controls(c: LaneCoeffs, u_before, u):
+    """v[i] = (1-f) u[i-1] + f u[i] for the chunk's controls ``u`` [length, lanes];
+    ``u_before`` [lanes] is the control before the chunk's first."""
+    u_prev = jnp.concatenate([u_before[None], u[:-1]], axis=0)
+    return c.w0 * u_prev + c.w1 * u
+
+
+def write_controls(buf, v, n0, cfg: KernelConfig):
+    """Store v [length, lanes], the interpolated controls of samples n0 .. n0+length-1."""
+    return jax.lax.dynamic_update_slice_in_dim(buf, v, jnp.mod(n0 - 1, cfg.buffer_len), axis=0)
 
 
 def read_delayed(buf, n0, c: LaneCoeffs, width: int, cfg: KernelConfig):
-    """u[n0-1-L+j] for j = 0..width-1, per lane: [width, lanes] in one gather."""
-    rows = (n0 - 2 - c.lag)[None, :] + jnp.arange(width, dtype=jnp.int32)[:, None]
+    """u_d[n0+j] = v[n0-L+j] for j = 0..width-1, per lane: [width, lanes] in one gather."""
+    rows = (n0 - 1 - c.lag)[None, :] + jnp.arange(width, dtype=jnp.int32)[:, None]
     # buffer_len is a power of two, so the mask is the modulo (negative rows too) and
     # every row is in bounds: the gather needs no bounds handling (a few % faster).
+    # Rows of v[i <= 0] other than v[0] are never written: they hold the zeros of S2.
     rows = jnp.bitwise_and(rows, cfg.buffer_len - 1)
     return jnp.take_along_axis(buf, rows, axis=0, mode="promise_in_bounds")
 
 
-def _advance(c, state, acc, buf, block, n0, length: int, cfg: KernelConfig):
-    """Step one chunk from its delayed-input ``block``, fold metrics, write controls back.
+def _advance(c, state, acc, buf, ud, n0, length: int, cfg: KernelConfig, out=None,
+             tail: bool = True):
+    """Step one chunk from its delayed inputs ``ud``, fold metrics, write v back.
 
-    The block of the *next* chunk is read here, after the write, and carried in the
+    The inputs of the *next* chunk are read here, after the write, and carried in the
     scan state: the in-place buffer update then precedes every read of the buffer,
-    which keeps XLA from copying the buffer each iteration.
+    which keeps XLA from copying the buffer each iteration. ``out``: see chunk_step;
+    ``tail``: see _accumulate.
     """
-    block = block[: length + 1]
+    ud = ud[:length]
     n = n0 + jnp.arange(length, dtype=jnp.int32)[:, None]
-    ud = jnp.where(n >= c.lag + 1, c.w0 * block[:-1] + c.w1 * block[1:],
-                   jnp.zeros_like(block[:-1]))
-    state, samples = chunk_step(c, state, ud, cfg.sim, unroll=cfg.unroll)
+    u_before = state.u
+    state, samples = chunk_step(c, state, ud, cfg.sim, unroll=cfg.unroll, out=out)
     if acc is not None:
-        acc = _accumulate(acc, samples, n, c, cfg)
-    buf = write_controls(buf, samples.u, n0, cfg)
-    next_block = read_delayed(buf, n0 + length, c, cfg.chunk + 1, cfg)
-    return state, acc, buf, next_block, samples
+        acc = _accumulate(acc, samples, n, c, cfg, tail)
+    buf = write_controls(buf, interpolated_controls(c, u_before, samples.u), n0, cfg)
+    next_ud = read_delayed(buf, n0 + length, c, cfg.chunk, cfg)
+    return state, acc, buf, next_ud, samples
 
 
 def _scan(c: LaneCoeffs, cfg: KernelConfig, dtype, record: bool, accumulate: bool):
     state, acc, buf = _initial(c, cfg, dtype)
     if not accumulate:
         acc = None
-    block = read_delayed(buf, jnp.int32(1), c, cfg.chunk + 1, cfg)
+    ud = read_delayed(buf, jnp.int32(1), c, cfg.chunk, cfg)
     n_steps = cfg.sim.n_samples - 1
     n_chunks, rem = divmod(n_steps, cfg.chunk)
 
-    def body(carry, _):
-        state, acc, buf, block, n0 = carry
-        state, acc, buf, block, samples = _advance(c, state, acc, buf, block, n0, cfg.chunk, cfg)
-        return (state, acc, buf, block, n0 + cfg.chunk), (samples if record else None)
+    # The looped chunk step writes each chunk's samples over the previous chunk's
+    # (carried in the scan state; 4-5 % faster than filling new arrays per chunk).
+    reuse = not cfg.unroll
 
-    (state, acc, buf, block, _), outs = jax.lax.scan(
-        body, (state, acc, buf, block, jnp.int32(1)), None, length=n_chunks)
+    def body(tail, carry, _):
+        state, acc, buf, ud, n0, out = carry
+        state, acc, buf, ud, samples = _advance(c, state, acc, buf, ud, n0, cfg.chunk, cfg, out,
+                                                tail)
+        out = (samples.y, samples.u) if reuse else None
+        return (state, acc, buf, ud, n0 + cfg.chunk, out), (samples if record else None)
+
+    out = (jnp.zeros_like(ud), jnp.zeros_like(ud)) if reuse else None
+    carry = (state, acc, buf, ud, jnp.int32(1), out)
+    # Scoring: the chunks before the steady-state tail (all but the last few) run in
+    # a scan of their own that skips the tail sum (3 % of the scoring path).
+    before_tail = 0
+    if accumulate and not record:
+        tail_start = cfg.sim.n_samples - min(cfg.criteria.tail_samples, cfg.sim.n_samples)
+        before_tail = min(max(0, -(-tail_start // cfg.chunk) - 1), n_chunks)
+        if before_tail:
+            carry, _ = jax.lax.scan(functools.partial(body, False), carry, None,
+                                    length=before_tail)
+    carry, outs = jax.lax.scan(functools.partial(body, True), carry, None,
+                               length=n_chunks - before_tail)
+    state, acc, buf, ud, _, out = carry
     tail = None
     if rem:
         n0 = jnp.int32(1 + n_chunks * cfg.chunk)
-        state, acc, buf, _, tail = _advance(c, state, acc, buf, block, n0, rem, cfg)
+        out = tuple(a[:rem] for a in out) if reuse else None
+        state, acc, buf, _, tail = _advance(c, state, acc, buf, ud, n0, rem, cfg, out)
     return state, acc, outs, tail
 
 

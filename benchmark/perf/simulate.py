@@ -264,8 +264,8 @@ def delay_line_floor(config):
 
     Same blocks, sharding, chunk (8), ring buffer and the very read/write functions
     of ``jaxsim.kernel`` (one gather of the chunk's delayed window, one block write
-    of its controls), but no plant, controller or metrics: the "control" is just the
-    mean of the window. Its throughput bounds what any kernel of this design can
+    of its interpolated controls), but no plant, controller or metrics: the "control"
+    is just half the delayed input. Its throughput bounds what any kernel of this design can
     reach on this machine, whatever the arithmetic costs.
     """
     import jax
@@ -283,16 +283,16 @@ def delay_line_floor(config):
 
     def line(c):
         buf = K.delay_buffer(c.kp, cfg)
-        block = K.read_delayed(buf, jnp.int32(1), c, chunk + 1, cfg)
+        ud = K.read_delayed(buf, jnp.int32(1), c, chunk, cfg)
 
         def body(carry, _):
-            buf, block, n0 = carry
-            u = 0.5 * (block[:-1] + block[1:]) * c.w0
-            buf = K.write_controls(buf, u, n0, cfg)
-            return (buf, K.read_delayed(buf, n0 + chunk, c, chunk + 1, cfg), n0 + chunk), None
+            buf, ud, n0 = carry
+            v = K.interpolated_controls(c, ud[-1], 0.5 * ud)
+            buf = K.write_controls(buf, v, n0, cfg)
+            return (buf, K.read_delayed(buf, n0 + chunk, c, chunk, cfg), n0 + chunk), None
 
-        (buf, block, _), _ = jax.lax.scan(body, (buf, block, jnp.int32(1)), None, length=n_chunks)
-        return block.sum(axis=0)
+        (buf, ud, _), _ = jax.lax.scan(body, (buf, ud, jnp.int32(1)), None, length=n_chunks)
+        return ud.sum(axis=0)
 
     n_dev = len(ev._devices(config))
 

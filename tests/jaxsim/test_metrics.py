@@ -7,6 +7,8 @@ The reference is ``tests/helpers.reference_metrics`` applied to the trajectories
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -161,3 +163,17 @@ def test_evaluate_reports_the_same_metrics(case):
         np.testing.assert_allclose(out[name], exp[name], rtol=0, atol=1e-9, equal_nan=True)
     np.testing.assert_array_equal(out["crossings"], exp["crossings"])
     np.testing.assert_array_equal(out["settled"], exp["settled"])
+
+
+@pytest.mark.parametrize("tail", [1, 7, 8, 9, 17, SIM.n_samples - 1, SIM.n_samples, 5000])
+def test_steady_state_tail_at_chunk_boundaries(case, tail):
+    """The scoring scan runs the chunks before the steady-state tail apart from the rest
+    (without the tail sum): tails ending inside, at and beyond chunk boundaries, and tails
+    longer than the horizon (all samples), against the reference's mean of the last ones."""
+    cols, ref, plants, gains = case
+    criteria = dataclasses.replace(SCORING.criteria, tail_samples=tail)
+    m = jaxsim.simulate_metrics(plants, gains, dataclasses.replace(SCORING, criteria=criteria))
+    expected = np.array([
+        reference_metrics(ref["time"], ref["y"][i], ref["u"][i], ref["e"][i], cols["theta"][i],
+                          tail=tail)["sse_pct"] for i in range(len(cols["k"]))])
+    np.testing.assert_allclose(m.sse_pct, expected, rtol=RTOL, atol=1e-10)

@@ -424,9 +424,13 @@ def test_unrolled_scoring_matches_the_loop():
         sim=SIM, max_theta=50.0, features=False, unroll_steps=True))
     for name in ("finite", "settled", "crossings", "settling_time", "t63"):
         np.testing.assert_array_equal(getattr(unrolled, name), getattr(loop, name), err_msg=name)
-    for name in ("iae", "overshoot_pct", "sse_pct", "control_rms", "y_final"):
+    for name in ("iae", "overshoot_pct", "control_rms", "y_final"):
         np.testing.assert_allclose(getattr(unrolled, name), getattr(loop, name), rtol=1e-12,
                                    equal_nan=True, err_msg=name)
+    # sse is |mean - r| / r: near a settled response a rounding of the tail sum is a
+    # large relative change, so it is compared in percentage points.
+    np.testing.assert_allclose(unrolled.sse_pct, loop.sse_pct, rtol=0, atol=1e-10,
+                               equal_nan=True, err_msg="sse_pct")
 
 
 def test_default_lane_buckets_follow_the_platform(monkeypatch):
