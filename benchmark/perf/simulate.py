@@ -286,12 +286,12 @@ def delay_line_floor(config):
         ud = K.read_delayed(buf, jnp.int32(1), c, chunk, cfg)
 
         def body(carry, _):
-            buf, ud, n0 = carry
-            v = K.interpolated_controls(c, ud[-1], 0.5 * ud)
-            buf = K.write_controls(buf, v, n0, cfg)
-            return (buf, K.read_delayed(buf, n0 + chunk, c, chunk, cfg), n0 + chunk), None
+            buf, ud, u_last, n0 = carry
+            u = 0.5 * ud
+            buf = K.write_controls(buf, K.interpolated_controls(c, u_last, u), n0, cfg)
+            return (buf, K.read_delayed(buf, n0 + chunk, c, chunk, cfg), u[-1], n0 + chunk), None
 
-        (buf, ud, _), _ = jax.lax.scan(body, (buf, ud, jnp.int32(1)), None, length=n_chunks)
+        (buf, ud, _, _), _ = jax.lax.scan(body, (buf, ud, c.kp, jnp.int32(1)), None, length=n_chunks)
         return ud.sum(axis=0)
 
     n_dev = len(ev._devices(config))

@@ -66,7 +66,9 @@ def test_delay_line_floor_runs_the_kernels_delay_line():
     from benchmark.perf import simulate as perf
 
     sim = jaxsim.SimConfig(sim_time=40.0, n_samples=401)
-    theta = np.array([0.95, 2.0, 3.37])  # lags 10, 20, 34 samples (>= one chunk of 8)
+    # Lags 10 (interpolated), 30 (an integer delay, whose v[0] reaches the last
+    # window), 34 (interpolated) samples: each at least one chunk of 8.
+    theta = np.array([0.95, 3.0, 3.37])
     n = len(theta)
     cases = perf.Cases(system=np.full(n, "fopdt", dtype=object), k=np.ones(n), t=np.full(n, 50.0),
                        tau1=np.full(n, np.nan), tau2=np.full(n, np.nan), theta=theta,
@@ -76,20 +78,24 @@ def test_delay_line_floor_runs_the_kernels_delay_line():
 
     chunk, dt = 8, sim.dt
     lag = np.ceil(theta / dt).astype(int)
-    w0 = 1.0 - (lag - theta / dt)
+    w1 = lag - theta / dt
+    w0 = 1.0 - w1
     n_chunks = (sim.n_samples - 1) // chunk
     want = []
     for i in range(n):
-        u = {0: cases.kp[i]}  # u[0]; u[<0] = 0
+        # The buffer holds the interpolated "controls" v; v[0] = Kp, v[<0] = 0.
+        v = {0: cases.kp[i]}
 
-        def window(n0, i=i, u=u):
-            return [u.get(n0 - 1 - lag[i] + j, 0.0) for j in range(chunk + 1)]
+        def window(n0, i=i, v=v):
+            return [v.get(n0 - lag[i] + j, 0.0) for j in range(chunk)]
 
+        u_last = cases.kp[i]
         for m in range(n_chunks):
             n0 = 1 + m * chunk
-            block = window(n0)
+            u = [0.5 * x for x in window(n0)]  # the "control": half the delayed input
             for j in range(chunk):
-                u[n0 + j] = 0.5 * (block[j] + block[j + 1]) * w0[i]
+                v[n0 + j] = w0[i] * (u[j - 1] if j else u_last) + w1[i] * u[j]
+            u_last = u[-1]
         want.append(sum(window(1 + n_chunks * chunk)))
     np.testing.assert_allclose(got, want, rtol=1e-12)
     assert np.all(np.asarray(want) != 0)
