@@ -385,17 +385,17 @@ def _scan(c: LaneCoeffs, cfg: KernelConfig, dtype, record: bool, accumulate: boo
     # (carried in the scan state; 4-5 % faster than filling new arrays per chunk).
     reuse = not cfg.unroll
 
-    def body(tail, carry, _):
+    def body(with_tail_sum, carry, _):
         state, acc, buf, ud, n0, out = carry
         state, acc, buf, ud, samples = _advance(c, state, acc, buf, ud, n0, cfg.chunk, cfg, out,
-                                                tail)
+                                                with_tail_sum)
         out = (samples.y, samples.u) if reuse else None
         return (state, acc, buf, ud, n0 + cfg.chunk, out), (samples if record else None)
 
     out = (jnp.zeros_like(ud), jnp.zeros_like(ud)) if reuse else None
     carry = (state, acc, buf, ud, jnp.int32(1), out)
     # Scoring: the chunks before the steady-state tail (all but the last few) run in
-    # a scan of their own that skips the tail sum (3 % of the scoring path).
+    # a scan of their own that skips the tail sum (2.5 % of the scoring path).
     before_tail = 0
     if accumulate and not record:
         tail_start = cfg.sim.n_samples - min(cfg.criteria.tail_samples, cfg.sim.n_samples)
