@@ -58,9 +58,10 @@ flattened buffer, pairs of samples per complex128 element (half the gathered
 elements; 0.78x), a gather of whole 8-lane vectors (XLA:CPU emits it as scalar loads
 too), sums kept per row of the chunk, indices and counts in floating point, pairwise
 (tree) sums over the chunk (1.02x, other rounding), validity judged once per chunk
-after the loop (0.62x: the freeze is a chain over the chunk's steps), the unrolled
-chunk with XLA:CPU's multi-output fusion (0.89x; that option makes the looped kernel
-3x slower), and the loop state as one stacked array (3-5x slower).
+after the loop (0.62x: the freeze is a chain over the chunk's steps; the check and
+freeze cost 7 % in all), the unrolled chunk with XLA:CPU's multi-output fusion
+(0.89x; that option makes the looped kernel 3x slower), and the loop state as one
+stacked array (3-5x slower).
 """
 
 from __future__ import annotations
