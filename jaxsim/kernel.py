@@ -175,18 +175,36 @@ def step(c: LaneCoeffs, x1, y, integral, y_prev, ud, sim: SimConfig):
     return x1, y_new, integral, u
 
 
+class DelayWeights(NamedTuple):
+    """How the delay line encodes a dead time (see the module docstring)."""
+
+    lag: object  # int32 L = ceil(θ/dt), at least 1 (0 for a non-finite θ becomes 1)
+    w0: object  # 1 - f, weight of u[i-1] in v[i]
+    w1: object  # f, weight of u[i] in v[i]
+    w_first: object  # weight of u[0] in v[0]: 1 for θ = 0, 0 for θ > 0, NaN for no θ
+
+
+def delay_weights(delay, xp=np) -> DelayWeights:
+    """The delay-line encoding of ``delay`` = θ/dt, with NumPy or ``jax.numpy`` as ``xp``
+    (so the batched host precomputation and the traceable one-lane path share it)."""
+    lag = xp.ceil(delay)
+    frac = lag - delay  # weight of u[n-L]; 0 for an integer delay
+    # No delay: u_d[n] = u[n-1], stored as L = 1, f = 1 (v[i] = u[i], v[0] = u[0]).
+    # A non-finite θ keeps NaN weights (the lane is invalid from its first step).
+    w_first = xp.where(xp.isfinite(delay) & (delay > 0), 0.0, frac)
+    w_first = xp.where(delay == 0, 1.0, w_first)
+    frac = xp.where(delay == 0, 1.0, frac)
+    stored = xp.maximum(xp.where(xp.isfinite(lag), lag, 0), 1).astype(xp.int32)
+    return DelayWeights(stored, 1.0 - frac, frac, w_first)
+
+
 def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype) -> LaneCoeffs:
     """Host-side precomputation in float64 (reciprocals, lag, weights), then cast (NumPy)."""
     dt = sim.dt
     theta = np.asarray(plants.theta, np.float64)
     delay = theta / dt
+    weights = delay_weights(delay)
     lag = np.ceil(delay)
-    frac = lag - delay  # weight of u[n-L]; 0 for an integer delay
-    # No delay: u_d[n] = u[n-1], stored as L = 1, f = 1 (v[i] = u[i], v[0] = u[0]).
-    # A non-finite θ keeps NaN weights (the lane is invalid from its first step).
-    w_first = np.where(np.isfinite(delay) & (delay > 0), 0.0, frac)
-    w_first = np.where(delay == 0, 1.0, w_first)
-    frac = np.where(delay == 0, 1.0, frac)
     tau2 = np.asarray(plants.tau2, np.float64)
     sopdt = tau2 > 0
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -203,7 +221,7 @@ def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype) -> Lane
     i32 = lambda a: np.where(np.isfinite(a), a, 0).astype(np.int32)
     return LaneCoeffs(
         k=f(plants.k), a1=f(a1), a2=f(a2), sopdt=np.asarray(sopdt),
-        w0=f(1.0 - frac), w1=f(frac), w_first=f(w_first), lag=np.maximum(i32(lag), 1),
+        w0=f(weights.w0), w1=f(weights.w1), w_first=f(weights.w_first), lag=weights.lag,
         kp=f(gains.kp), ki=f(gains.ki), kd_dt=f(kd_dt), k_theta=i32(k_theta),
     )
 

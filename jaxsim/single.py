@@ -45,12 +45,8 @@ def _coeffs(k, tau1, tau2, theta, kp, ki, kd, sim: SimConfig) -> _sim.LaneCoeffs
     """Traceable version of ``simulate.lane_coeffs`` for one lane."""
     dt = sim.dt
     delay = theta / dt
+    weights = _sim.delay_weights(delay, jnp)
     lag = jnp.ceil(delay)
-    frac = lag - delay
-    # As lane_coeffs: no delay is stored as L = 1, f = 1, v[0] = u[0].
-    w_first = jnp.where(jnp.isfinite(delay) & (delay > 0), 0.0, frac)
-    w_first = jnp.where(delay == 0, 1.0, w_first)
-    frac = jnp.where(delay == 0, 1.0, frac)
     sopdt = tau2 > 0
     a2 = jnp.where(sopdt, dt / jnp.where(sopdt, tau2, 1.0), 0.0)
     k_theta = jnp.where((lag - 1) * dt >= theta, lag - 1, lag)
@@ -58,8 +54,8 @@ def _coeffs(k, tau1, tau2, theta, kp, ki, kd, sim: SimConfig) -> _sim.LaneCoeffs
     one = lambda x: jnp.reshape(x, (1,))
     return _sim.LaneCoeffs(
         k=one(k), a1=one(dt / tau1), a2=one(a2), sopdt=one(sopdt),
-        w0=one(1.0 - frac), w1=one(frac), w_first=one(w_first),
-        lag=one(jnp.maximum(jnp.where(jnp.isfinite(lag), lag, 0), 1).astype(jnp.int32)),
+        w0=one(weights.w0), w1=one(weights.w1), w_first=one(weights.w_first),
+        lag=one(weights.lag),
         kp=one(kp), ki=one(ki), kd_dt=one(kd / dt), k_theta=one(k_theta.astype(jnp.int32)))
 
 
