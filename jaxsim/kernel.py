@@ -288,11 +288,11 @@ def chunk_step(c: LaneCoeffs, s: LoopState, ud, sim: SimConfig, unroll: bool = F
 
 
 def _accumulate(a: Accumulators, smp: ChunkSamples, n, c: LaneCoeffs, cfg: KernelConfig,
-                tail: bool = True) -> Accumulators:
+                with_tail_sum: bool = True) -> Accumulators:
     """Fold one chunk of samples (sample indices ``n`` [length, 1]) into the S1 sums.
 
-    ``tail`` False: the chunk is known to lie before the steady-state tail (static),
-    so the tail sum is left alone.
+    ``with_tail_sum`` False: the chunk is known to lie before the steady-state tail
+    (static), so the tail sum is left alone.
     """
     sim, crit = cfg.sim, cfg.criteria
     y, e, u = smp
@@ -314,7 +314,8 @@ def _accumulate(a: Accumulators, smp: ChunkSamples, n, c: LaneCoeffs, cfg: Kerne
         abs_e=a.abs_e + jnp.sum(jnp.abs(e), axis=0),
         y_max=jnp.maximum(a.y_max, jnp.max(y, axis=0)),
         y_min=jnp.minimum(a.y_min, jnp.min(y, axis=0)),
-        tail=(a.tail + jnp.sum(jnp.where(in_tail, y, jnp.zeros_like(y)), axis=0)) if tail else a.tail,
+        tail=(a.tail + jnp.sum(jnp.where(in_tail, y, jnp.zeros_like(y)), axis=0)
+              if with_tail_sum else a.tail),
         u_sq=a.u_sq + jnp.sum(u * u, axis=0),
         last_outside=jnp.maximum(a.last_outside, jnp.max(jnp.where(outside, n, -1), axis=0)),
         crossings=crossings,
@@ -373,20 +374,20 @@ def read_delayed(buf, n0, c: LaneCoeffs, width: int, cfg: KernelConfig):
 
 
 def _advance(c, state, acc, buf, ud, n0, length: int, cfg: KernelConfig, out=None,
-             tail: bool = True):
+             with_tail_sum: bool = True):
     """Step one chunk from its delayed inputs ``ud``, fold metrics, write v back.
 
     The inputs of the *next* chunk are read here, after the write, and carried in the
     scan state: the in-place buffer update then precedes every read of the buffer,
     which keeps XLA from copying the buffer each iteration. ``out``: see chunk_step;
-    ``tail``: see _accumulate.
+    ``with_tail_sum``: see _accumulate.
     """
     ud = ud[:length]
     n = n0 + jnp.arange(length, dtype=jnp.int32)[:, None]
     u_before = state.u
     state, samples = chunk_step(c, state, ud, cfg.sim, unroll=cfg.unroll, out=out)
     if acc is not None:
-        acc = _accumulate(acc, samples, n, c, cfg, tail)
+        acc = _accumulate(acc, samples, n, c, cfg, with_tail_sum)
     buf = write_controls(buf, interpolated_controls(c, u_before, samples.u), n0, cfg)
     next_ud = read_delayed(buf, n0 + length, c, cfg.chunk, cfg)
     return state, acc, buf, next_ud, samples

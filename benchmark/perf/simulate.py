@@ -265,8 +265,8 @@ def delay_line_floor(config):
     Same blocks, sharding, chunk (8), ring buffer and the very read/write functions
     of ``jaxsim.kernel`` (one gather of the chunk's delayed window, one block write
     of its interpolated controls), but no plant, controller or metrics: the "control"
-    is just half the delayed input. Its throughput bounds what any kernel of this design can
-    reach on this machine, whatever the arithmetic costs.
+    is just half the delayed input. Its throughput bounds what any kernel of this
+    design can reach on this machine, whatever the arithmetic costs.
     """
     import jax
     import jax.numpy as jnp
