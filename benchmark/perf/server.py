@@ -24,6 +24,7 @@ conversions of one sweep call.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import platform
 import statistics
@@ -376,6 +377,7 @@ def main(argv=None) -> int:
     )
     for path in ("server, batching on", "server, batching off"):
         print(_step_line(path, by[(grpo_label, path)], args.steps))
+    print(_call_cost_line(grpo_cols, config, (args.candidates, args.clients * args.candidates)))
     print()
     print(_conversion_line(sweep_cols, jaxsim.evaluate(**sweep_cols, config=config,
                                                         scored_gains=True), config))
@@ -396,18 +398,34 @@ def _step_line(path: str, r: dict, steps: int) -> str:
     )
 
 
+def _best_ms(fn, repeats: int = 5) -> float:
+    """Minimum wall time of ``repeats`` calls of ``fn``, in ms."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * min(times)
+
+
+def _call_cost_line(cols: dict, config, sizes: tuple[int, ...]) -> str:
+    """What coalescing can save: one in-process ``evaluate`` of each size, alone (no
+    other thread running), as the server calls it."""
+    import jaxsim
+
+    parts = []
+    for n in sizes:
+        rows = _slice(cols, 0, n)
+        call = functools.partial(jaxsim.evaluate, **rows, config=config, scored_gains=True)
+        call()
+        parts.append(f"{n} rows {_best_ms(call, 20):.1f} ms")
+    return "one in-process evaluate call alone (best of 20): " + ", ".join(parts)
+
+
 def _conversion_line(cols: dict, out: dict, config) -> str:
     """Where the wire overhead goes: the Python-side conversions of one sweep call."""
     from reward_server import convert
     from reward_server.proto import reward_pb2 as pb
-
-    def best(fn, repeats=5):
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t0)
-        return 1e3 * min(times)
 
     limits = convert.Limits(max_items=len(cols["k"]), max_theta=config.max_theta)
 
@@ -428,7 +446,7 @@ def _conversion_line(cols: dict, out: dict, config) -> str:
         "server builds the response": build_response,
         "client decodes it": lambda: convert.result_columns(response.results),
     }
-    parts = ", ".join(f"{name} {best(fn):.1f} ms" for name, fn in steps.items())
+    parts = ", ".join(f"{name} {_best_ms(fn):.1f} ms" for name, fn in steps.items())
     return f"conversions of one {len(cols['k'])}-item call (best of 5): {parts}"
 
 

@@ -73,3 +73,11 @@ def test_step_breakdown_counts_the_batchers_calls(output):
     calls, rows, _, _ = _step_line(output, "server, batching on")
     assert 1.0 <= calls <= 5.0
     assert abs(calls * rows - 80) <= calls / 2 + 0.005 * rows + 1e-9  # printed rounding
+
+
+def test_single_call_costs_are_printed(output):
+    # One request's slice and one whole step, each evaluated alone in-process.
+    m = re.search(r"one in-process evaluate call alone \(best of 20\): "
+                  r"16 rows ([\d.]+) ms, 80 rows ([\d.]+) ms", output)
+    assert m, output
+    assert all(float(v) > 0 for v in m.groups())
