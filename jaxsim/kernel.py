@@ -33,35 +33,35 @@ The same chunk step serves every path: ``score_kernel`` accumulates the S1
 quantities inside the scan (no [lanes, N] array), ``features_kernel`` also keeps y
 (for the peak features), ``trajectory_kernel`` stacks y, u and e.
 
-What costs time on a CPU. A sampling profile of the compiled loop (one 128-lane
-block on one core, paper horizon) puts the chunk-step loop at 33 %, the gather of
-each chunk's window at 24 % and the S1 sums at about 30 % (nine small loops over the
-chunk's samples, 2-6 % each; the crossing count is the largest). XLA:CPU emits the
-gather as scalar loads (its target options ask LLVM for no vector gathers on AVX-512
-CPUs, and with the ISA capped at AVX2 LLVM scalarises them too), 45 instructions per
-8 elements, and the loop is load-bound: from a flattened buffer it takes 36 per 8
-but as long, and its write turned scalar. Each step of the chunk loop is nine fused
-loops over the lanes (about 50 instructions per 8-lane vector and step). Two things
-about XLA:CPU decide the rest of the design. A scan runs fast only when XLA compiles
-the whole loop into one function (``jaxsim.host`` lifts the size limit for that);
-otherwise each fused loop of the body is dispatched on every iteration. And an
-unrolled chain of steps is re-evaluated by every fused loop that consumes it, so the
-chunk's steps are a loop that writes each sample once (``KernelConfig.unroll`` keeps
-the straight-line form for accelerators, where each fused loop is a kernel launch);
-the loop writes over the previous chunk's sample arrays, carried in the scan state
-(filling new ones cost 4-5 %), and the chunks before the steady-state tail run in a
-scan of their own without the tail sum (2.5 %). Chunks of 8 and blocks of 128 lanes
-per core (buffers in L2) are the best trade-off measured. Measured no faster or
-slower: a lane-major buffer (one contiguous slice per lane instead of a gather), a
-skewed buffer (per-lane scatter on write), a buffer tiled by 8 steps per lane, a
-flattened buffer, pairs of samples per complex128 element (half the gathered
-elements; 0.78x), a gather of whole 8-lane vectors (XLA:CPU emits it as scalar loads
-too), sums kept per row of the chunk, indices and counts in floating point, pairwise
-(tree) sums over the chunk (1.02x, other rounding), validity judged once per chunk
-after the loop (0.62x: the freeze is a chain over the chunk's steps; the check and
-freeze cost 7 % in all), the unrolled chunk with XLA:CPU's multi-output fusion
-(0.89x; that option makes the looped kernel 3x slower), and the loop state as one
-stacked array (3-5x slower).
+What costs time on a CPU. ``python -m benchmark.perf.kernel_variants`` times this
+kernel against variants of itself in one process (one 128-lane block on one core).
+The chunk's steps are a loop that writes each sample once: unrolled, every fused
+loop consuming the chain re-evaluates it (0.78x; ``KernelConfig.unroll`` keeps the
+straight-line form for accelerators, where each fused loop is a kernel launch). The
+loop writes over the previous chunk's sample arrays, carried in the scan state
+(filling two new arrays per chunk is 2 % slower), and the chunks before the
+steady-state tail run in a scan of their own without the tail sum (2 %). The
+validity check and freeze of S2 cost 6-8 % in all; chunks of 16 and 32 are 0.96x
+and 0.66x. A scan runs fast only when XLA compiles the whole loop into one function
+(``jaxsim.host`` lifts the size limit for that); otherwise each fused loop of the
+body is dispatched on every iteration. Blocks of 128 lanes per core (buffers in L2)
+are the best trade-off measured.
+
+From one-off experiments outside the benchmark scripts (a sampling profile and
+variants timed once, kept here as the record of what was tried): the chunk-step
+loop, the window gather and the S1 sums take about a third of the time each. XLA:CPU
+emits the gather as scalar loads (its target options ask LLVM for no vector gathers
+on AVX-512 CPUs, and with the ISA capped at AVX2 LLVM scalarises them too), and each
+step of the chunk loop as nine fused loops over the lanes. No faster or slower: a
+lane-major buffer (one contiguous slice per lane instead of a gather), a skewed
+buffer (per-lane scatter on write), a buffer tiled by 8 steps per lane, a flattened
+buffer (its write turned scalar), pairs of samples per complex128 element (half the
+gathered elements, but slower), a gather of whole 8-lane vectors (XLA:CPU emits it
+as scalar loads too), sums kept per row of the chunk, indices and counts in floating
+point, pairwise (tree) sums over the chunk (other rounding), validity judged once per
+chunk after the loop (slower: the freeze is a chain over the chunk's steps), the
+unrolled chunk with XLA:CPU's multi-output fusion (that option makes the looped
+kernel about 3x slower), and the loop state as one stacked array (3-5x slower).
 """
 
 from __future__ import annotations
@@ -402,7 +402,7 @@ def _scan(c: LaneCoeffs, cfg: KernelConfig, dtype, record: bool, accumulate: boo
     n_chunks, rem = divmod(n_steps, cfg.chunk)
 
     # The looped chunk step writes each chunk's samples over the previous chunk's
-    # (carried in the scan state; 4-5 % faster than filling new arrays per chunk).
+    # (carried in the scan state; 2 % faster than filling new arrays per chunk).
     reuse = not cfg.unroll
 
     def body(with_tail_sum, carry, _):
@@ -415,7 +415,7 @@ def _scan(c: LaneCoeffs, cfg: KernelConfig, dtype, record: bool, accumulate: boo
     out = (jnp.zeros_like(ud), jnp.zeros_like(ud)) if reuse else None
     carry = (state, acc, buf, ud, jnp.int32(1), out)
     # Scoring: the chunks before the steady-state tail (all but the last few) run in
-    # a scan of their own that skips the tail sum (2.5 % of the scoring path).
+    # a scan of their own that skips the tail sum (2 % of the scoring path).
     before_tail = 0
     if accumulate and not record:
         tail_start = cfg.sim.n_samples - min(cfg.criteria.tail_samples, cfg.sim.n_samples)
