@@ -4,10 +4,19 @@ and the gated reward of the paper's S5.
 
 Entry points: :func:`evaluate` (columns in, columns out; mirrored by
 ``python -m jaxsim evaluate``), :func:`simulate_trajectories`, :func:`simulate`
-(one lane, vmap- and grad-friendly) and the parser/tuning helpers.
+(one lane, vmap- and grad-friendly) and the parser/tuning helpers. Beyond the
+paper's loop, :class:`SimConfig` takes actuator limits with anti-windup, a step load
+disturbance and measurement noise (:class:`Actuator`, :class:`LoadDisturbance`,
+:class:`MeasurementNoise`); their defaults (None) are the paper's loop.
 """
 
-from .config import Criteria as Criteria, SimConfig as SimConfig
+from .config import (
+    Actuator as Actuator,
+    Criteria as Criteria,
+    LoadDisturbance as LoadDisturbance,
+    MeasurementNoise as MeasurementNoise,
+    SimConfig as SimConfig,
+)
 from .evaluate import (
     OUTPUT_COLUMNS as OUTPUT_COLUMNS,
     REWARD_VERSION as REWARD_VERSION,
@@ -39,7 +48,8 @@ from .tuning import (
 )
 
 __all__ = [
-    "Criteria", "EvalConfig", "FAILURE_REASONS", "Gains", "IMC_MULTIPLIERS",
+    "Actuator", "Criteria", "EvalConfig", "FAILURE_REASONS", "Gains", "IMC_MULTIPLIERS",
+    "LoadDisturbance", "MeasurementNoise",
     "OUTPUT_COLUMNS", "ParsedCompletion", "PlantBatch", "REWARD_VERSION",
     "ResponseMetrics", "SimConfig", "TrajectoryResult", "evaluate", "format_gains",
     "group_advantages", "imc_gains", "margins", "parse_completion", "routh_hurwitz_stable",

@@ -42,7 +42,8 @@ output columns: every input column above (as given), then
   phase_margin_deg    exact-delay phase margin, min over crossovers (empty: no crossover)
   crossover_rad_s     gain-crossover frequency of that margin
   gain_margin         1/|L| at the -180 deg phase crossover (inf: none)
-  delay_margin_s      phase margin in rad / crossover frequency
+  delay_margin_s      smallest extra dead time that destabilises the loop: min over
+                      gain crossovers of PM_k [rad] / w_k (PM / crossover_rad_s with one)
   reward              gated reward R of S12 (-1 invalid/unsafe, [-0.5, 0] safe, [0.5, 1] success)
   r_stab, r_perf, r_iae, r_gain, r_fmt, q    its components (S21-S32) and quality score
   failure_reason      empty when safe; parse_error | invalid_sign | divergent |
@@ -51,6 +52,14 @@ output columns: every input column above (as given), then
 A bad row (missing or non-numeric value, non-positive time constant, ...) is reported
 on stderr with its row number and column and gets invalid_input; the other rows are
 scored normally.
+
+beyond the paper's loop (all off by default): --u-min/--u-max clip the control the
+plant receives (with --anti-windup clamp, the integral holds while the control is
+beyond a limit and the error pushes further out); --load-time/--load-size add a step
+load to the plant input; --noise-std adds white Gaussian noise to the output the
+controller measures (row i of the file gets noise stream i of --noise-seed). The
+metrics are those of the process output; the stability columns stay the linear
+analysis of S5.1.
 """
 
 
@@ -81,6 +90,24 @@ def _read_csv(path: str):
     return header, rows
 
 
+def _loop_options(args) -> dict:
+    """SimConfig keyword arguments for the loop options given on the command line."""
+    from .config import Actuator, LoadDisturbance, MeasurementNoise
+
+    options = {}
+    if args.u_min is not None or args.u_max is not None:
+        options["actuator"] = Actuator(
+            u_min=-math.inf if args.u_min is None else args.u_min,
+            u_max=math.inf if args.u_max is None else args.u_max, anti_windup=args.anti_windup)
+    if (args.load_time is None) != (args.load_size is None):
+        raise ValueError("--load-time and --load-size go together")
+    if args.load_time is not None:
+        options["load"] = LoadDisturbance(time=args.load_time, size=args.load_size)
+    if args.noise_std is not None:
+        options["noise"] = MeasurementNoise(std=args.noise_std, seed=args.noise_seed)
+    return options
+
+
 def _evaluate_command(args) -> int:
     import jax
 
@@ -98,7 +125,7 @@ def _evaluate_command(args) -> int:
                          f"(see --help for the columns)")
     config = EvalConfig(
         sim=SimConfig(sim_time=args.sim_time, n_samples=args.n_samples,
-                      setpoint=args.setpoint, y_bound=args.y_bound),
+                      setpoint=args.setpoint, y_bound=args.y_bound, **_loop_options(args)),
         criteria=Criteria(overshoot_pct=args.max_overshoot, sse_pct=args.max_sse),
         dtype=args.dtype, features=not args.no_features,
         sample_interval=args.sample_interval)
@@ -117,7 +144,8 @@ def _evaluate_command(args) -> int:
             sl = slice(start, start + args.block_rows)
             part = evaluate(**{c: v[sl] for c, v in columns.items()},
                             **{c: v[sl] for c, v in extra.items()},
-                            config=config, errors="mark")
+                            config=config, errors="mark",
+                            noise_stream=np.arange(start, min(start + args.block_rows, n)))
             for key, val in part.items():
                 results.setdefault(key, []).extend(list(val))
             bar.update(len(columns["system"][sl]))
@@ -178,6 +206,21 @@ def build_parser() -> argparse.ArgumentParser:
                          "(e.g. 1.0 for 1-second curves; default: full resolution)")
     ev.add_argument("--no-features", action="store_true",
                     help="skip attenuation ratio and period (faster: no trajectories kept)")
+    ev.add_argument("--u-min", type=float, default=None,
+                    help="actuator lower limit on the control u (default: none)")
+    ev.add_argument("--u-max", type=float, default=None,
+                    help="actuator upper limit on the control u (default: none)")
+    ev.add_argument("--anti-windup", choices=("clamp", "none"), default="clamp",
+                    help="with actuator limits: clamp = conditional integration (default), "
+                         "none = the integral winds up")
+    ev.add_argument("--load-time", type=float, default=None,
+                    help="time in s from which a step load disturbance enters the plant input")
+    ev.add_argument("--load-size", type=float, default=None,
+                    help="size of that load, in units of u (with --load-time)")
+    ev.add_argument("--noise-std", type=float, default=None,
+                    help="standard deviation of white measurement noise on y (default: none)")
+    ev.add_argument("--noise-seed", type=int, default=0,
+                    help="seed of the measurement noise (default 0)")
     ev.add_argument("--dtype", choices=("float64", "float32"), default="float64",
                     help="simulation precision (default float64)")
     ev.add_argument("--devices", type=int, default=None,
@@ -199,7 +242,8 @@ def main(argv=None) -> int:
         use_host_devices(args.devices)  # before the first JAX computation
         try:
             from .config import SimConfig
-            SimConfig(sim_time=args.sim_time, n_samples=args.n_samples, y_bound=args.y_bound)
+            SimConfig(sim_time=args.sim_time, n_samples=args.n_samples, y_bound=args.y_bound,
+                      **_loop_options(args))
         except ValueError as exc:
             raise SystemExit(f"error: {exc}")
         return _evaluate_command(args)

@@ -9,6 +9,67 @@ time constants, dead time) travels as arrays.
 from __future__ import annotations
 
 import dataclasses
+import math
+
+ANTI_WINDUP = ("clamp", "none")
+
+
+@dataclasses.dataclass(frozen=True)
+class Actuator:
+    """Actuator limits: the plant (and the delay line) receive clip(u, u_min, u_max).
+
+    The recorded control u and its RMS are the actuator's output. ``anti_windup``:
+    "clamp" (conditional integration: the integral holds at a step where the
+    unclipped control lies beyond a limit and the error drives it further out) or
+    "none" (the integral winds up).
+    """
+
+    u_min: float = -math.inf
+    u_max: float = math.inf
+    anti_windup: str = "clamp"
+
+    def __post_init__(self) -> None:
+        if math.isnan(self.u_min) or math.isnan(self.u_max) or not self.u_min < self.u_max:
+            raise ValueError(f"Actuator needs u_min < u_max, got u_min={self.u_min!r}, "
+                             f"u_max={self.u_max!r}")
+        if self.anti_windup not in ANTI_WINDUP:
+            raise ValueError(f"Actuator.anti_windup must be one of {ANTI_WINDUP}, "
+                             f"got {self.anti_windup!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class LoadDisturbance:
+    """A step load disturbance: ``size`` (in units of u) is added to the plant input
+    of every Euler step that starts at or after ``time`` s (from t_{n-1} >= time on)."""
+
+    time: float
+    size: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.time) and self.time >= 0):
+            raise ValueError(f"LoadDisturbance.time must be finite and >= 0, got {self.time!r}")
+        if not math.isfinite(self.size):
+            raise ValueError(f"LoadDisturbance.size must be finite, got {self.size!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class MeasurementNoise:
+    """White Gaussian noise on the output the controller measures: y_m[n] = y[n] + std w[n].
+
+    The metrics are those of the process output y (the noise-free response). w[n] of
+    lane i is a function of (seed, i, n) only (see ``jaxsim.kernel.noise_samples``),
+    so a row's noise does not depend on how lanes are blocked or padded.
+    """
+
+    std: float
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.std) and self.std >= 0):
+            raise ValueError(f"MeasurementNoise.std must be finite and >= 0, got {self.std!r}")
+        if not (isinstance(self.seed, int) and 0 <= self.seed < 2**32):
+            raise ValueError(f"MeasurementNoise.seed must be an integer in [0, 2**32), "
+                             f"got {self.seed!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -21,12 +82,19 @@ class SimConfig:
         so dt = sim_time / (N - 1) = 0.1 s.
       setpoint: step setpoint r (1).
       y_bound: a lane is invalid once |y| exceeds this (3).
+      actuator, load, noise: beyond the paper (None, the default, is the paper's
+        loop): actuator limits with anti-windup (:class:`Actuator`), a step load
+        disturbance (:class:`LoadDisturbance`) and measurement noise
+        (:class:`MeasurementNoise`). They change the loop, not the S1 definitions.
     """
 
     sim_time: float = 4000.0
     n_samples: int = 40001
     setpoint: float = 1.0
     y_bound: float = 3.0
+    actuator: Actuator | None = None
+    load: LoadDisturbance | None = None
+    noise: MeasurementNoise | None = None
 
     def __post_init__(self) -> None:
         if not self.sim_time > 0:
@@ -35,11 +103,25 @@ class SimConfig:
             raise ValueError(f"SimConfig.n_samples must be >= 2, got {self.n_samples!r}")
         if not self.y_bound > 0:
             raise ValueError(f"SimConfig.y_bound must be > 0, got {self.y_bound!r}")
+        for name, kind in (("actuator", Actuator), ("load", LoadDisturbance),
+                           ("noise", MeasurementNoise)):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, kind):
+                raise TypeError(f"SimConfig.{name} must be a {kind.__name__} or None, "
+                                f"got {value!r}")
 
     @property
     def dt(self) -> float:
         """Sampling interval in s."""
         return self.sim_time / (self.n_samples - 1)
+
+    def first_sample_at(self, t: float) -> int:
+        """The first sample index n with n dt >= t (the same float product as t_n = n dt)."""
+        dt = self.dt
+        n = math.ceil(t / dt)
+        if n > 0 and (n - 1) * dt >= t:
+            n -= 1
+        return n if n * dt >= t else n + 1
 
     @property
     def setpoint_scale(self) -> float:

@@ -298,9 +298,29 @@ def _kernel_configs(lag: np.ndarray, config: EvalConfig):
     return groups
 
 
+def _padded_index(idx: np.ndarray, size: int) -> np.ndarray:
+    """``idx`` padded to ``size`` with copies of its first lane."""
+    return np.concatenate([idx, np.full(size - len(idx), idx[0])])
+
+
 def _padded(arrays, idx: np.ndarray, size: int):
-    take = np.concatenate([idx, np.full(size - len(idx), idx[0])])
+    take = _padded_index(idx, size)
     return type(arrays)(*(np.asarray(a)[take] for a in arrays))
+
+
+def _stream_ids(lane_ids, n: int) -> np.ndarray:
+    """Measurement-noise stream of each of ``n`` lanes: ``lane_ids`` checked, or 0..n-1."""
+    if lane_ids is None:
+        return np.arange(n, dtype=np.int64)
+    ids = np.asarray(lane_ids)
+    if ids.shape != (n,):
+        raise ValueError(f"noise_stream must have one entry per row ({n}), got shape {ids.shape}")
+    if ids.dtype.kind not in "iu":
+        raise ValueError(f"noise_stream must be integers, got dtype {ids.dtype}")
+    bad = np.flatnonzero((ids < 0) | (ids >= 2**32))
+    if len(bad):
+        raise ValueError(f"noise_stream must be in [0, 2**32), got {ids[bad[0]]!r} at row {bad[0]}")
+    return ids.astype(np.int64)
 
 
 def _mode(config: EvalConfig) -> str:
@@ -322,9 +342,14 @@ def _mode_buckets(config: EvalConfig, mode: str) -> tuple[int, ...]:
     return fit or buckets[:1]
 
 
-def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, mode: str, on_block=None):
-    """Run one kernel (see ``_mode``) over all lanes; yields (idx, output)."""
+def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, mode: str, on_block=None,
+               lane_ids=None):
+    """Run one kernel (see ``_mode``) over all lanes; yields (idx, output).
+
+    ``lane_ids``: each lane's measurement-noise stream (default: its index).
+    """
     lag = _sim.delay_lag(plants.theta, config.sim)
+    lane_ids = _stream_ids(lane_ids, plants.k.shape[0])
     if config.max_theta is not None and np.any(plants.theta > config.max_theta):
         bad = int(np.flatnonzero(plants.theta > config.max_theta)[0])
         raise ValueError(f"theta = {plants.theta[bad]!r} at lane {bad} exceeds "
@@ -341,7 +366,7 @@ def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, mode: str, 
             for idx in _blocks(group, buckets):
                 block_dev, size = _block_shape(_bucket(len(idx), buckets), n_dev)
                 coeffs = _sim.lane_coeffs(_padded(plants, idx, size), _padded(gains, idx, size),
-                                          config.sim, dtype)
+                                          config.sim, dtype, lane_ids[_padded_index(idx, size)])
                 yield idx, _executable(cfg, block_dev, mode, coeffs)(coeffs)  # asynchronous
 
     # Trajectory blocks are fetched as soon as they are launched (each holds
@@ -383,12 +408,14 @@ def _scatter(dst: _metrics.ResponseMetrics, idx, src: _metrics.ResponseMetrics):
 
 
 def simulate_metrics(plants: PlantBatch, gains: Gains, config: EvalConfig = EvalConfig(),
-                     *, on_block=None) -> _metrics.ResponseMetrics:
+                     *, on_block=None, lane_ids=None) -> _metrics.ResponseMetrics:
     """S1 metrics of every lane (NumPy in, NumPy out).
 
     Uses the scoring path unless ``config.features`` or ``config.sample_interval``
     ask for trajectory-based quantities; then trajectories are produced in blocks
-    and reduced at once, so memory stays bounded by one block.
+    and reduced at once, so memory stays bounded by one block. ``lane_ids``: the
+    measurement-noise stream of each lane (default: its index; see
+    ``SimConfig.noise``).
     """
     plants = PlantBatch(*(np.asarray(a, np.float64) for a in plants))
     gains = Gains(*(np.asarray(a, np.float64) for a in gains))
@@ -397,7 +424,7 @@ def simulate_metrics(plants: PlantBatch, gains: Gains, config: EvalConfig = Eval
     if n == 0:
         return out
     mode = _mode(config)
-    for idx, res in _run_lanes(plants, gains, config, mode, on_block=on_block):
+    for idx, res in _run_lanes(plants, gains, config, mode, on_block=on_block, lane_ids=lane_ids):
         if mode == "trajectory":
             m = _metrics.from_trajectory(res.y, res.u, res.e, res.finite, plants.theta[idx],
                                          config.sim, config.criteria, stride=config.stride)
@@ -415,8 +442,9 @@ def simulate_metrics(plants: PlantBatch, gains: Gains, config: EvalConfig = Eval
 
 
 def simulate_trajectories_arrays(plants: PlantBatch, gains: Gains, config: EvalConfig = EvalConfig(),
-                                 decimate: int = 1):
-    """Sampled y, u, e [lanes, M] and finite [lanes] (NumPy), every ``decimate``-th sample."""
+                                 decimate: int = 1, lane_ids=None):
+    """Sampled y, u, e [lanes, M] and finite [lanes] (NumPy), every ``decimate``-th sample
+    (``lane_ids``: see :func:`simulate_metrics`)."""
     if decimate < 1:
         raise ValueError(f"decimate must be >= 1, got {decimate!r}")
     plants = PlantBatch(*(np.asarray(a, np.float64) for a in plants))
@@ -425,7 +453,7 @@ def simulate_trajectories_arrays(plants: PlantBatch, gains: Gains, config: EvalC
     m = len(range(0, config.sim.n_samples, decimate))
     y, u, e = (np.full((n, m), np.nan) for _ in range(3))
     finite = np.zeros(n, bool)
-    for idx, res in _run_lanes(plants, gains, config, "trajectory"):
+    for idx, res in _run_lanes(plants, gains, config, "trajectory", lane_ids=lane_ids):
         y[idx], u[idx], e[idx] = (np.asarray(a)[:, ::decimate] for a in (res.y, res.u, res.e))
         finite[idx] = res.finite
     time = np.arange(config.sim.n_samples)[::decimate] * config.sim.dt
@@ -510,10 +538,21 @@ def _has_text(v) -> bool:
     return isinstance(v, str)
 
 
+def _empty_cells(values, n: int) -> np.ndarray:
+    """Entries of a column that hold nothing: None or a blank string (the whole column
+    when it is not given). Numbers, NaN included, are values."""
+    if values is None:
+        return np.ones(n, bool)
+    if isinstance(values, np.ndarray) and values.dtype.kind in "fiub":
+        return np.zeros(n, bool)
+    arr = column_values("gains", values, n)
+    return np.array([v is None or (isinstance(v, str) and not v.strip()) for v in arr], bool)
+
+
 def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, completion=None,
              trajectories: bool = False, *, truncated=None, config: EvalConfig = EvalConfig(),
              errors: str = "raise", progress=None,
-             scored_gains: bool = False) -> dict[str, np.ndarray]:
+             scored_gains: bool = False, noise_stream=None) -> dict[str, np.ndarray]:
     """Simulate, check and score PID candidates given as columns; returns columns.
 
     Args:
@@ -534,6 +573,9 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
       scored_gains: also return "scored_kp", "scored_ki", "scored_kd", the gains each
         row was simulated with (parsed from its completion, or its own kp/ki/kd; NaN
         where a completion did not parse), so a caller need not parse again.
+      noise_stream: with ``config.sim.noise``, the noise stream of each row
+        (integers in [0, 2**32); default: the row's index), e.g. the row numbers of
+        a file scored in parts.
 
     Returns:
       dict with the keys of OUTPUT_COLUMNS (plus "prev_iae", "completion",
@@ -544,6 +586,7 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
         raise ValueError(f"errors must be 'raise' or 'mark', got {errors!r}")
     system_col = np.asarray(system, dtype=object).reshape(-1)
     n = system_col.shape[0]
+    streams = _stream_ids(noise_stream, n)
     plants, sopdt, row_errors = plants_from_columns(system_col, k, t, tau1, tau2, theta)
     gains = gains_from_columns(kp, ki, kd, n, row_errors)
     prev = _numbers("prev_iae", prev_iae, n, row_errors)
@@ -555,6 +598,17 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
             trunc[i] = _as_bool(v)
         except ValueError as exc:
             row_errors.append(RowError(i, "truncated", str(exc)))
+    # An IAE is finite; NaN (or nothing) means "no previous controller".
+    for i in np.flatnonzero(np.isinf(prev)):
+        row_errors.append(RowError(int(i), "prev_iae",
+                                   f"must be finite (leave it empty when unknown), got {prev[i]!r}"))
+    # A row without a completion is scored from its gains, so an empty gain cell is a
+    # missing input (a NaN gain is a candidate, and fails the sign rule).
+    has_text = np.array([_has_text(v) for v in texts], bool)
+    for name, values in (("kp", kp), ("ki", ki), ("kd", kd)):
+        for i in np.flatnonzero(_empty_cells(values, n) & ~has_text):
+            row_errors.append(RowError(int(i), name, "missing value (a row without a completion "
+                                                     "is scored from kp, ki and kd)"))
     row_errors.sort(key=lambda e: e.row)
     if row_errors and errors == "raise":
         raise ValueError(str(row_errors[0]))
@@ -583,7 +637,8 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
         # the host prepares them meanwhile.
         stab = _launch_stability(sub(plants, sim_rows), sub(cand, sim_rows), config)
         _scatter(m, sim_rows, simulate_metrics(sub(plants, sim_rows), sub(cand, sim_rows),
-                                               config, on_block=progress))
+                                               config, on_block=progress,
+                                               lane_ids=streams[sim_rows]))
         r_sub, m_sub = _collect_stability(stab, len(sim_rows))
         routh[sim_rows] = r_sub
         for name in marg._fields:
@@ -654,7 +709,8 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
         for name in ("y", "u", "e"):
             out[name] = np.full((n, m_samples), np.nan)
         if len(sim_rows):
-            _, y, u, e, _ = simulate_trajectories_arrays(sub(plants, sim_rows), sub(cand, sim_rows), config)
+            _, y, u, e, _ = simulate_trajectories_arrays(sub(plants, sim_rows), sub(cand, sim_rows),
+                                                         config, lane_ids=streams[sim_rows])
             out["y"][sim_rows], out["u"][sim_rows], out["e"][sim_rows] = y, u, e
     return out
 
@@ -748,11 +804,12 @@ class TrajectoryResult(NamedTuple):
 
 def simulate_trajectories(system, k, t, tau1, tau2, theta, kp, ki, kd, *,
                           config: SimConfig | EvalConfig = SimConfig(),
-                          decimate: int = 1) -> TrajectoryResult:
+                          decimate: int = 1, noise_stream=None) -> TrajectoryResult:
     """Closed-loop step responses for columns (same inputs as :func:`evaluate`).
 
     Invalid rows raise ValueError naming the row and column. ``decimate`` keeps every
-    k-th sample (the first and the step structure are unchanged).
+    k-th sample (the first and the step structure are unchanged). ``noise_stream``:
+    see :func:`evaluate`.
     """
     cfg = config if isinstance(config, EvalConfig) else EvalConfig(sim=config)
     system_col = np.asarray(system, dtype=object).reshape(-1)
@@ -761,4 +818,5 @@ def simulate_trajectories(system, k, t, tau1, tau2, theta, kp, ki, kd, *,
     gains = gains_from_columns(kp, ki, kd, n, errs)
     if errs:
         raise ValueError(str(sorted(errs, key=lambda e: e.row)[0]))
-    return TrajectoryResult(*simulate_trajectories_arrays(plants, gains, cfg, decimate))
+    return TrajectoryResult(*simulate_trajectories_arrays(plants, gains, cfg, decimate,
+                                                          _stream_ids(noise_stream, n)))

@@ -33,16 +33,32 @@ The same chunk step serves every path: ``score_kernel`` accumulates the S1
 quantities inside the scan (no [lanes, N] array), ``features_kernel`` also keeps y
 (for the peak features), ``trajectory_kernel`` stacks y, u and e.
 
+Beyond the paper's loop, three options of ``SimConfig`` enter :func:`step` and
+nowhere else (None, the default, compiles exactly the paper's kernel):
+
+* ``actuator``: the plant and the delay line receive clip(u, u_min, u_max), and the
+  recorded u is the clipped one. Anti-windup "clamp" is conditional integration:
+  at a step where the unclipped u lies beyond a limit and the controller's error
+  drives it further out, the integral keeps its previous value (u recomputed with
+  it, then clipped).
+* ``load``: a step load of ``size`` added to the plant input of every Euler step
+  n-1 -> n with t_{n-1} >= ``time``.
+* ``noise``: the controller measures y_m[n] = y[n] + std w[n] (n = 0 included) and
+  acts on e_m = r - y_m (proportional, integral and derivative terms); y, e = r - y
+  and the metrics stay those of the process. w[n] of a lane is a function of
+  (seed, lane id, n) only (:func:`noise_samples`, a counter-based generator), so it
+  does not depend on the block, the padding or the chunk a lane runs in.
+
 What costs time on a CPU. ``python -m benchmark.perf.kernel_variants`` times this
 kernel against variants of itself in one process (one 128-lane block on one core).
 The chunk's steps are a loop that writes each sample once: unrolled, every fused
-loop consuming the chain re-evaluates it (0.78x; ``KernelConfig.unroll`` keeps the
+loop consuming the chain re-evaluates it (0.76-0.78x; ``KernelConfig.unroll`` keeps the
 straight-line form for accelerators, where each fused loop is a kernel launch). The
 loop writes over the previous chunk's sample arrays, carried in the scan state
-(filling two new arrays per chunk is 2 % slower), and the chunks before the
-steady-state tail run in a scan of their own without the tail sum (2 %). The
-validity check and freeze of S2 cost 6-8 % in all; chunks of 16 and 32 are 0.96x
-and 0.66x. A scan runs fast only when XLA compiles the whole loop into one function
+(filling two new arrays per chunk is 2-5 % slower), and the chunks before the
+steady-state tail run in a scan of their own without the tail sum (0-2 %). The
+validity check and freeze of S2 cost 6-10 % in all; chunks of 16 and 32 are 0.94-0.97x
+and 0.65-0.67x. A scan runs fast only when XLA compiles the whole loop into one function
 (``jaxsim.host`` lifts the size limit for that); otherwise each fused loop of the
 body is dispatched on every iteration. Blocks of 128 lanes per core (buffers in L2)
 are the best trade-off measured.
@@ -113,6 +129,7 @@ class LaneCoeffs(NamedTuple):
     ki: jax.Array  # [lanes], 1/s
     kd_dt: jax.Array  # [lanes], Kd/dt
     k_theta: jax.Array  # [lanes], int32: first sample index k with k dt >= θ
+    lane_id: jax.Array | None = None  # [lanes], uint32 noise stream (only with SimConfig.noise)
 
 
 class LoopState(NamedTuple):
@@ -128,6 +145,7 @@ class LoopState(NamedTuple):
     e: jax.Array  # [lanes], last error
     u: jax.Array  # [lanes], last control
     alive: jax.Array  # [lanes], bool: still valid
+    ym: jax.Array | None = None  # [lanes], last measured output (only with SimConfig.noise)
 
 
 class Accumulators(NamedTuple):
@@ -159,20 +177,86 @@ class ScoreOutput(NamedTuple):
     final: LoopState
 
 
-def step(c: LaneCoeffs, x1, y, integral, y_prev, ud, sim: SimConfig):
+def step(c: LaneCoeffs, x1, y, integral, ym_prev, ud, sim: SimConfig, load=None, noise=None):
     """One Euler step of plant and PID (S2, S7, S8) given the delayed control ``ud``.
 
     FOPDT lanes keep x1 == y; SOPDT lanes advance the first lag, then the second with
-    the updated first-lag state. Returns (x1, y, integral, u). Pure and elementwise.
+    the updated first-lag state. ``ym_prev``: the previous measured output (y itself
+    without noise), for the derivative term. The options of ``sim`` beyond the
+    paper's loop enter here only: ``load`` (the load disturbance of this step, added
+    to the plant input), ``noise`` (std w[n], added to the output the controller
+    measures) and ``sim.actuator`` (limits and anti-windup). Returns (x1, y,
+    integral, u, ym), u the actuator's output. Pure and elementwise.
     """
     dtype = y.dtype
     r = jnp.asarray(sim.setpoint, dtype)
-    x1 = x1 + c.a1 * (c.k * ud - x1)
+    u_in = ud if load is None else ud + load
+    x1 = x1 + c.a1 * (c.k * u_in - x1)
     y_new = jnp.where(c.sopdt, y + c.a2 * (x1 - y), x1)
-    e = r - y_new
-    integral = integral + e * jnp.asarray(sim.dt, dtype)
-    u = c.kp * e + c.ki * integral + c.kd_dt * (e - (r - y_prev))
-    return x1, y_new, integral, u
+    ym = y_new if noise is None else y_new + noise
+    e = r - ym
+    i_new = integral + e * jnp.asarray(sim.dt, dtype)
+    u = c.kp * e + c.ki * i_new + c.kd_dt * (e - (r - ym_prev))
+    act = sim.actuator
+    if act is not None:
+        if act.anti_windup == "clamp":
+            # Conditional integration: hold the integral while the unclipped control
+            # is beyond a limit and the error pushes it further out (Ki >= 0).
+            winding = ((u > act.u_max) & (e > 0)) | ((u < act.u_min) & (e < 0))
+            i_new = jnp.where(winding, integral, i_new)
+            u = c.kp * e + c.ki * i_new + c.kd_dt * (e - (r - ym_prev))
+        u = jnp.clip(u, jnp.asarray(act.u_min, dtype), jnp.asarray(act.u_max, dtype))
+    return x1, y_new, i_new, u, ym
+
+
+def _mix32(x):
+    """A 32-bit avalanche mix (the MurmurHash3 finalizer): every output bit depends on
+    every input bit. uint32 in, uint32 out; products wrap modulo 2**32."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x85EBCA6B)
+    x = x ^ (x >> 13)
+    x = x * jnp.uint32(0xC2B2AE35)
+    return x ^ (x >> 16)
+
+
+def noise_samples(lane_id, n, noise, dtype):
+    """std w[n] for lanes ``lane_id`` [lanes] at samples ``n`` [m]: [m, lanes].
+
+    w is standard normal and a function of (noise.seed, lane, n) only: a counter-based
+    generator (seed, lane and sample index hashed into one 32-bit uniform u, then
+    w = sqrt(2) erfinv(2u - 1) on 2**23 levels of u), so any lane's noise can be
+    generated anywhere without carrying a state; |w| < 5.5. Public so that tests and
+    studies can reproduce the noise a kernel saw.
+    """
+    u32 = lambda v: jnp.asarray(v, jnp.uint32)
+    lane = u32(lane_id)[None, :]
+    k = u32(n)[:, None]
+    seed = _mix32(u32(noise.seed) ^ u32(0x5BD1E995))
+    h = _mix32(_mix32(_mix32(seed ^ (lane * u32(0x9E3779B9))) ^ (k * u32(0x85EBCA77))))
+    return jnp.asarray(noise.std, dtype) * gaussian_from_bits(h).astype(dtype)
+
+
+def gaussian_from_bits(h):
+    """Standard normal values from uniform uint32 ``h``: the top 23 bits as
+    u = (k + 1/2) / 2**23, then sqrt(2) erfinv(2u - 1), in float32.
+
+    float32 whatever the simulation's dtype: the noise needs no more digits, and
+    float32 erfinv costs a fraction of float64's (in a one-off comparison the kernel
+    with noise ran 2.6x faster than with float64 erfinv, and 2.9x faster than with
+    ``jax.random``'s threefry keys). u is exact in float32 and 2u - 1 lies in
+    [-1 + 2**-23, 1 - 2**-23], so every value is finite (|w| < 5.5).
+    """
+    k = jnp.right_shift(jnp.asarray(h, jnp.uint32), jnp.uint32(9)).astype(jnp.float32)
+    return math.sqrt(2.0) * jax.lax.erf_inv((k + 0.5) * (2.0 ** -22) - 1.0)
+
+
+def load_at(n, sim: SimConfig, dtype):
+    """The load disturbance entering the Euler step to sample ``n`` (None without one):
+    ``size`` once the step starts at t_{n-1} >= time."""
+    if sim.load is None:
+        return None
+    first = sim.first_sample_at(sim.load.time) + 1  # the first n with t_{n-1} >= time
+    return jnp.where(n >= first, jnp.asarray(sim.load.size, dtype), jnp.zeros((), dtype))
 
 
 class DelayWeights(NamedTuple):
@@ -198,8 +282,13 @@ def delay_weights(delay, xp=np) -> DelayWeights:
     return DelayWeights(stored, 1.0 - frac, frac, w_first)
 
 
-def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype) -> LaneCoeffs:
-    """Host-side precomputation in float64 (reciprocals, lag, weights), then cast (NumPy)."""
+def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype,
+                lane_ids=None) -> LaneCoeffs:
+    """Host-side precomputation in float64 (reciprocals, lag, weights), then cast (NumPy).
+
+    ``lane_ids``: each lane's measurement-noise stream (default 0, 1, 2, ...); used
+    only with ``sim.noise``.
+    """
     dt = sim.dt
     theta = np.asarray(plants.theta, np.float64)
     delay = theta / dt
@@ -223,20 +312,36 @@ def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype) -> Lane
         k=f(plants.k), a1=f(a1), a2=f(a2), sopdt=np.asarray(sopdt),
         w0=f(weights.w0), w1=f(weights.w1), w_first=f(weights.w_first), lag=weights.lag,
         kp=f(gains.kp), ki=f(gains.ki), kd_dt=f(kd_dt), k_theta=i32(k_theta),
+        lane_id=None if sim.noise is None else _lane_ids(lane_ids, theta.shape[0]),
     )
 
 
-def _checked_step(c: LaneCoeffs, x1, integral, alive, y_keep, u_keep, ud, sim: SimConfig):
-    """One step of :func:`step` with the validity check and the freeze of S2."""
+def _lane_ids(lane_ids, lanes: int) -> np.ndarray:
+    ids = np.arange(lanes) if lane_ids is None else np.asarray(lane_ids)
+    if ids.shape != (lanes,) or ids.dtype.kind not in "iu" or np.any(ids < 0) or np.any(ids >= 2**32):
+        raise ValueError(f"lane_ids must be {lanes} integers in [0, 2**32), got {lane_ids!r}")
+    return ids.astype(np.uint32)
+
+
+def _checked_step(c: LaneCoeffs, x1, integral, alive, y_keep, u_keep, ud, sim: SimConfig,
+                  load=None, noise=None, ym=None):
+    """One step of :func:`step` with the validity check and the freeze of S2.
+
+    ``ym``: the previous measured output, carried only with measurement noise
+    (without it the measured output is y_keep). Returns (x1, integral, alive,
+    y_keep, u_keep, ym).
+    """
     # y_keep is y while the lane is valid; a dead lane's state is never read.
-    x1, y, integral, u = step(c, x1, y_keep, integral, y_keep, ud, sim)
+    x1, y, integral, u, ym = step(c, x1, y_keep, integral, y_keep if ym is None else ym, ud, sim,
+                                  load, noise)
     # |y| <= bound is False for NaN; |u| < inf is False for NaN and ±inf.
     alive = alive & (jnp.abs(y) <= sim.y_bound) & (jnp.abs(u) < jnp.inf)
-    return x1, integral, alive, jnp.where(alive, y, y_keep), jnp.where(alive, u, u_keep)
+    return (x1, integral, alive, jnp.where(alive, y, y_keep), jnp.where(alive, u, u_keep),
+            None if noise is None else ym)
 
 
 def chunk_step(c: LaneCoeffs, s: LoopState, ud, sim: SimConfig, unroll: bool = False,
-               out: tuple | None = None):
+               out: tuple | None = None, n0=None):
     """Advance the loop over one chunk given its delayed inputs ``ud`` [length, lanes].
 
     The steps run over a small state (x1, y, ∫e). Each step checks validity and
@@ -252,26 +357,35 @@ def chunk_step(c: LaneCoeffs, s: LoopState, ud, sim: SimConfig, unroll: bool = F
     the loop's every step is several kernel launches, while the unrolled chain fuses
     into a few kernels per chunk. ``out``: arrays (y, u) [length, lanes] the loop
     writes the samples into, whatever they hold (default: new zeros); passing the
-    previous chunk's saves filling two fresh arrays on every chunk.
+    previous chunk's saves filling two fresh arrays on every chunk. ``n0``: the
+    sample index of the chunk's first step (needed by a load disturbance or
+    measurement noise only).
     """
     dtype = s.y.dtype
     r = jnp.asarray(sim.setpoint, dtype)
+    length = ud.shape[0]
+    # Beyond the paper's loop: this chunk's noise, drawn at once, and each step's load.
+    noise = (None if sim.noise is None else
+             noise_samples(c.lane_id, n0 + jnp.arange(length, dtype=jnp.int32), sim.noise, dtype))
+    load = (lambda j: None) if sim.load is None else (lambda j: load_at(n0 + j, sim, dtype))
     if unroll:
-        x1, integral, alive, y_keep, u_keep = s.x1, s.integral, s.alive, s.y, s.u
+        x1, integral, alive, y_keep, u_keep, ym = s.x1, s.integral, s.alive, s.y, s.u, s.ym
         ys, us = [], []
-        for j in range(ud.shape[0]):
-            x1, integral, alive, y_keep, u_keep = _checked_step(
-                c, x1, integral, alive, y_keep, u_keep, ud[j], sim)
+        for j in range(length):
+            x1, integral, alive, y_keep, u_keep, ym = _checked_step(
+                c, x1, integral, alive, y_keep, u_keep, ud[j], sim, load(j),
+                None if noise is None else noise[j], ym)
             ys.append(y_keep)
             us.append(u_keep)
         y_all, u_all = jnp.stack(ys), jnp.stack(us)
     else:
         def one(j, carry):
-            *st, y_all, u_all = carry
-            x1, integral, alive, y_keep, u_keep = _checked_step(c, *st, ud[j], sim)
+            *st, ym, y_all, u_all = carry
+            x1, integral, alive, y_keep, u_keep, ym = _checked_step(
+                c, *st, ud[j], sim, load(j), None if noise is None else noise[j], ym)
             y_all = jax.lax.dynamic_update_index_in_dim(y_all, y_keep, j, 0)
             u_all = jax.lax.dynamic_update_index_in_dim(u_all, u_keep, j, 0)
-            return x1, integral, alive, y_keep, u_keep, y_all, u_all
+            return x1, integral, alive, y_keep, u_keep, ym, y_all, u_all
 
         # A loop, not unrolled code, on a CPU: every consumer of an unrolled chain
         # (the stacked samples, each S1 sum, the state) became its own fused loop
@@ -279,11 +393,12 @@ def chunk_step(c: LaneCoeffs, s: LoopState, ud, sim: SimConfig, unroll: bool = F
         # chunk of 8 for the stack alone. The loop writes each step's samples once;
         # with XLA:CPU compiling whole loops (jaxsim.host) it costs no dispatch.
         y_all, u_all = (jnp.zeros_like(ud), jnp.zeros_like(ud)) if out is None else out
-        x1, integral, alive, y_keep, u_keep, y_all, u_all = jax.lax.fori_loop(
-            0, ud.shape[0], one, (s.x1, s.integral, s.alive, s.y, s.u, y_all, u_all))
+        x1, integral, alive, y_keep, u_keep, ym, y_all, u_all = jax.lax.fori_loop(
+            0, length, one, (s.x1, s.integral, s.alive, s.y, s.u, s.ym, y_all, u_all))
     samples = ChunkSamples(y_all, r - y_all, u_all)
     # The next chunk continues from the frozen y (the derivative term reads it).
-    state = LoopState(x1=x1, y=y_keep, integral=integral, e=r - y_keep, u=u_keep, alive=alive)
+    state = LoopState(x1=x1, y=y_keep, integral=integral, e=r - y_keep, u=u_keep, alive=alive,
+                      ym=ym)
     return state, samples
 
 
@@ -325,13 +440,24 @@ def _accumulate(a: Accumulators, smp: ChunkSamples, n, c: LaneCoeffs, cfg: Kerne
 
 
 def _initial(c: LaneCoeffs, cfg: KernelConfig, dtype):
-    """State after sample 0 (y = 0, e = r, u = Kp r), its accumulators and the buffer."""
+    """State after sample 0 (y = 0, e = r, u = Kp r), its accumulators and the buffer.
+
+    With measurement noise the controller's first error is r - std w[0]; with an
+    actuator u[0] is clipped.
+    """
     sim = cfg.sim
     lanes = c.k.shape
     zero = jnp.zeros(lanes, dtype)
     r = jnp.full(lanes, sim.setpoint, dtype)
-    u0 = c.kp * r
-    state = LoopState(zero, zero, zero, r, u0, jnp.ones(lanes, bool))
+    ym0 = None
+    if sim.noise is None:
+        u0 = c.kp * r
+    else:
+        ym0 = noise_samples(c.lane_id, jnp.zeros(1, jnp.int32), sim.noise, dtype)[0]
+        u0 = c.kp * (r - ym0)
+    if sim.actuator is not None:
+        u0 = jnp.clip(u0, jnp.asarray(sim.actuator.u_min, dtype), jnp.asarray(sim.actuator.u_max, dtype))
+    state = LoopState(zero, zero, zero, r, u0, jnp.ones(lanes, bool), ym0)
     acc = Accumulators(zero, jnp.full(lanes, -jnp.inf, dtype), jnp.full(lanes, jnp.inf, dtype),
                        zero, zero, jnp.full(lanes, -1, jnp.int32), jnp.zeros(lanes, jnp.int32),
                        zero, jnp.full(lanes, -1, jnp.int32))
@@ -385,7 +511,7 @@ def _advance(c, state, acc, buf, ud, n0, length: int, cfg: KernelConfig, out=Non
     ud = ud[:length]
     n = n0 + jnp.arange(length, dtype=jnp.int32)[:, None]
     u_before = state.u
-    state, samples = chunk_step(c, state, ud, cfg.sim, unroll=cfg.unroll, out=out)
+    state, samples = chunk_step(c, state, ud, cfg.sim, unroll=cfg.unroll, out=out, n0=n0)
     if acc is not None:
         acc = _accumulate(acc, samples, n, c, cfg, with_tail_sum)
     buf = write_controls(buf, interpolated_controls(c, u_before, samples.u), n0, cfg)
@@ -402,7 +528,7 @@ def _scan(c: LaneCoeffs, cfg: KernelConfig, dtype, record: bool, accumulate: boo
     n_chunks, rem = divmod(n_steps, cfg.chunk)
 
     # The looped chunk step writes each chunk's samples over the previous chunk's
-    # (carried in the scan state; 2 % faster than filling new arrays per chunk).
+    # (carried in the scan state; 2-5 % faster than filling new arrays per chunk).
     reuse = not cfg.unroll
 
     def body(with_tail_sum, carry, _):
@@ -415,7 +541,7 @@ def _scan(c: LaneCoeffs, cfg: KernelConfig, dtype, record: bool, accumulate: boo
     out = (jnp.zeros_like(ud), jnp.zeros_like(ud)) if reuse else None
     carry = (state, acc, buf, ud, jnp.int32(1), out)
     # Scoring: the chunks before the steady-state tail (all but the last few) run in
-    # a scan of their own that skips the tail sum (2 % of the scoring path).
+    # a scan of their own that skips the tail sum (0-2 % of the scoring path).
     before_tail = 0
     if accumulate and not record:
         tail_start = cfg.sim.n_samples - min(cfg.criteria.tail_samples, cfg.sim.n_samples)

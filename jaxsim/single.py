@@ -41,7 +41,7 @@ class LaneMetrics(NamedTuple):
     y_final: jax.Array
 
 
-def _coeffs(k, tau1, tau2, theta, kp, ki, kd, sim: SimConfig) -> _sim.LaneCoeffs:
+def _coeffs(k, tau1, tau2, theta, kp, ki, kd, sim: SimConfig, noise_stream=0) -> _sim.LaneCoeffs:
     """Traceable version of ``simulate.lane_coeffs`` for one lane."""
     dt = sim.dt
     delay = theta / dt
@@ -56,41 +56,71 @@ def _coeffs(k, tau1, tau2, theta, kp, ki, kd, sim: SimConfig) -> _sim.LaneCoeffs
         k=one(k), a1=one(dt / tau1), a2=one(a2), sopdt=one(sopdt),
         w0=one(weights.w0), w1=one(weights.w1), w_first=one(weights.w_first),
         lag=one(weights.lag),
-        kp=one(kp), ki=one(ki), kd_dt=one(kd / dt), k_theta=one(k_theta.astype(jnp.int32)))
+        kp=one(kp), ki=one(ki), kd_dt=one(kd / dt), k_theta=one(k_theta.astype(jnp.int32)),
+        lane_id=None if sim.noise is None else one(jnp.asarray(noise_stream, jnp.uint32)))
 
 
-@functools.partial(jax.jit, static_argnames=("sim", "criteria", "max_theta", "chunk"))
 def simulate(k, tau1, tau2, theta, kp, ki, kd, *, sim: SimConfig = SimConfig(),
              criteria: Criteria = Criteria(), max_theta: float = 200.0,
-             chunk: int = 1) -> LaneMetrics:
+             chunk: int = 1, noise_stream=0) -> LaneMetrics:
     """Simulate one PID loop (S2) and return its S1 metrics, differentiably.
 
     Args:
       k: process gain. tau1, tau2: lags in s (tau2 = 0: FOPDT with T = tau1).
       theta: dead time in s, at most ``max_theta``. kp, ki [1/s], kd [s]: PID gains.
       sim, criteria: static settings. max_theta: sizes the delay buffer.
-      chunk: steps per scan iteration; must not exceed theta/dt (1 is always valid).
+      chunk: steps per scan iteration; must not exceed max(ceil(theta/dt), 1) (1 is
+        always valid).
+      noise_stream: the measurement-noise stream with ``sim.noise`` (as a row index
+        of :func:`jaxsim.evaluate`).
 
     Returns:
       :class:`LaneMetrics` of JAX scalars.
+
+    Raises:
+      ValueError: a concrete theta beyond ``max_theta``, or one too short for
+        ``chunk``. A traced theta (under ``jax.vmap``/``jax.grad``) cannot be checked
+        on the host: out of range, its lane comes back with finite False and NaN
+        metrics instead of numbers read from the wrong end of the delay line.
     """
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk!r}")
+    if not isinstance(theta, jax.core.Tracer):
+        values = np.atleast_1d(np.asarray(theta, np.float64))
+        lag = _sim.delay_lag(values, sim)
+        bad = (values > max_theta) | (np.maximum(lag, 1) < chunk)
+        if np.any(bad):
+            raise ValueError(
+                f"theta = {float(values[np.argmax(bad)])!r} is outside what this call can simulate: "
+                f"it needs theta <= max_theta = {max_theta!r} and "
+                f"max(ceil(theta/dt), 1) >= chunk = {chunk!r}")
+    return _simulate(k, tau1, tau2, theta, kp, ki, kd, sim=sim, criteria=criteria,
+                     max_theta=max_theta, chunk=chunk, noise_stream=noise_stream)
+
+
+@functools.partial(jax.jit, static_argnames=("sim", "criteria", "max_theta", "chunk"))
+def _simulate(k, tau1, tau2, theta, kp, ki, kd, *, sim: SimConfig, criteria: Criteria,
+              max_theta: float, chunk: int, noise_stream) -> LaneMetrics:
     # Dtype follows the inputs (float32 stays float32 under x64); the default float
     # only when no input is floating.
     dtype = jnp.result_type(k, tau1, tau2, theta, kp, ki, kd)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
     args = [jnp.asarray(a, dtype) for a in (k, tau1, tau2, theta, kp, ki, kd)]
-    c = _coeffs(*args, sim)
+    c = _coeffs(*args, sim, noise_stream)
     max_lag = int(np.ceil(max_theta / sim.dt))
     cfg = _sim.KernelConfig(sim, criteria, chunk=chunk,
                             buffer_len=_sim.buffer_length(max_lag, chunk))
     final, acc, _, _ = _sim._scan(c, cfg, dtype, record=False, accumulate=True)
     n, dt, r = sim.n_samples, sim.dt, sim.setpoint
     m = min(criteria.tail_samples, n)
-    settled = acc.last_outside[0] < n - 1
+    # A dead time the delay line cannot hold, or shorter than a chunk (see simulate).
+    lag = jnp.ceil(args[3] / dt)
+    fits = (args[3] <= max_theta) & (jnp.maximum(lag, 1) >= chunk)
+    settled = (acc.last_outside[0] < n - 1) & fits
     reached = acc.t63_index[0] >= 0
-    return LaneMetrics(
-        finite=final.alive[0],
+    out = LaneMetrics(
+        finite=final.alive[0] & fits,
         iae=acc.abs_e[0] * dt,
         overshoot_pct=jnp.maximum(0.0, (acc.y_max[0] - r) / r) * 100.0,
         sse_pct=jnp.abs(acc.tail[0] / m - r) / abs(r) * 100.0,
@@ -103,3 +133,8 @@ def simulate(k, tau1, tau2, theta, kp, ki, kd, *, sim: SimConfig = SimConfig(),
         y_max=acc.y_max[0],
         y_final=final.y[0],
     )
+    poison = lambda v: (jnp.where(fits, v, jnp.nan) if jnp.issubdtype(v.dtype, jnp.floating)
+                        else v)
+    return out._replace(**{name: poison(getattr(out, name)) for name in
+                           ("iae", "overshoot_pct", "sse_pct", "settling_time", "t63",
+                            "control_rms", "y_max", "y_final")})

@@ -497,12 +497,12 @@ def columns_from_score_request(
             index=bad,
             field=f"current.{('kp', 'ki', 'kd')[j]}",
         )
-    bad = _first_bad(np.isnan(prev_iae) & prev_set)
+    bad = _first_bad(~np.isfinite(prev_iae) & prev_set)
     if bad is None:
         bad = _first_bad(prev_iae < 0)
     if bad is not None:
         raise RequestError(
-            f"{float(prev_iae[bad])!r} must be >= 0 (leave it unset when unknown)",
+            f"{float(prev_iae[bad])!r} must be finite and >= 0 (leave it unset when unknown)",
             index=bad,
             field="prev_iae",
         )

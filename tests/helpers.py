@@ -18,8 +18,19 @@ TOL = {np.dtype("float64"): (1e-12, 1e-12), np.dtype("float32"): (2e-3, 2e-3)}
 
 
 def reference_simulate(system, k, t, tau1, tau2, theta, kp, ki, kd, *,
-                       sim_time=4000.0, n_samples=40001, r=1.0, y_bound=3.0):
-    """Simulate lanes with the S2 equations; returns dict of [lanes, N] arrays."""
+                       sim_time=4000.0, n_samples=40001, r=1.0, y_bound=3.0,
+                       u_min=-np.inf, u_max=np.inf, anti_windup="clamp",
+                       load_time=None, load_size=0.0, noise=None):
+    """Simulate lanes with the S2 equations; returns dict of [lanes, N] arrays.
+
+    Beyond the paper (defaults: the paper's loop): the actuator passes
+    clip(u, u_min, u_max) to the plant; with anti_windup="clamp" the integral keeps
+    its old value at a step where the unclipped u is beyond a limit and the
+    controller's error points further out. ``load_size`` is added to the plant input
+    of every Euler step n-1 -> n with t_{n-1} >= load_time. ``noise`` [lanes, N] is
+    added to y to give the output the controller measures. y, e = r - y and the
+    (clipped) u are recorded.
+    """
     system = np.asarray(system)
     lanes = len(system)
     k, t, tau1, tau2, theta, kp, ki, kd = (
@@ -33,8 +44,11 @@ def reference_simulate(system, k, t, tau1, tau2, theta, kp, ki, kd, *,
     sopdt = system == "sopdt"
     x1 = np.zeros(lanes)
     integral = np.zeros(lanes)
+    noise = np.zeros((lanes, n)) if noise is None else np.asarray(noise, np.float64)
     e[:, 0] = r - y[:, 0]
-    u[:, 0] = kp * e[:, 0]
+    ec = np.zeros((lanes, n))  # the controller's error r - (y + noise)
+    ec[:, 0] = r - (y[:, 0] + noise[:, 0])
+    u[:, 0] = np.clip(kp * ec[:, 0], u_min, u_max)
     delay_steps = theta / dt
     alive = np.ones(lanes, dtype=bool)
     rows = np.arange(lanes)
@@ -53,13 +67,21 @@ def reference_simulate(system, k, t, tau1, tau2, theta, kp, ki, kd, *,
             interp = np.where(frac > 0, u0_ * (1.0 - frac) + u1_ * frac, u0_)
             ud = np.where(available, interp, 0.0)
             y_prev = y[:, step - 1]
+            if load_time is not None and (step - 1) * dt >= load_time:
+                ud = ud + load_size
             y_f = y_prev + dt / np.where(sopdt, 1.0, t) * (k * ud - y_prev)
             x1_new = x1 + dt / np.where(sopdt, tau1, 1.0) * (k * ud - x1)
             y_s = y_prev + dt / np.where(sopdt, tau2, 1.0) * (x1_new - y_prev)
             y_new = np.where(sopdt, y_s, y_f)
             e_new = r - y_new
-            i_new = integral + e_new * dt
-            u_new = kp * e_new + ki * i_new + kd * (e_new - e[:, step - 1]) / dt
+            ec_new = r - (y_new + noise[:, step])
+            i_new = integral + ec_new * dt
+            u_new = kp * ec_new + ki * i_new + kd * (ec_new - ec[:, step - 1]) / dt
+            if anti_windup == "clamp":
+                hold = ((u_new > u_max) & (ec_new > 0)) | ((u_new < u_min) & (ec_new < 0))
+                i_new = np.where(hold, integral, i_new)
+                u_new = kp * ec_new + ki * i_new + kd * (ec_new - ec[:, step - 1]) / dt
+            u_new = np.clip(u_new, u_min, u_max)
             ok = (np.isfinite(y_new) & np.isfinite(e_new) & np.isfinite(u_new)
                   & (np.abs(y_new) <= y_bound))
             newly_dead = alive & ~ok
@@ -69,6 +91,7 @@ def reference_simulate(system, k, t, tau1, tau2, theta, kp, ki, kd, *,
             y[:, step] = np.where(alive, y_new, y[:, step - 1])
             e[:, step] = np.where(alive, e_new, e[:, step - 1])
             u[:, step] = np.where(alive, u_new, u[:, step - 1])
+            ec[:, step] = np.where(alive, ec_new, ec[:, step - 1])
             x1 = np.where(alive, np.where(sopdt, x1_new, 0.0), x1)
             integral = np.where(alive, i_new, integral)
     time = np.arange(n) * dt

@@ -12,10 +12,15 @@ drifts between runs, so only ratios within one run mean much):
 * ``no validity check``: the step without the check and freeze of S2 (not S2: a
   bound on what any cheaper check could gain; identical here when no lane fails);
 * ``unrolled steps``: ``KernelConfig(unroll=True)``, the accelerators' form;
-* ``chunks of 16`` / ``chunks of 32``: longer chunks (fewer scan iterations).
+* ``chunks of 16`` / ``chunks of 32``: longer chunks (fewer scan iterations);
+* ``actuator limits`` / ``load disturbance`` / ``measurement noise``: the shipped
+  kernel on a loop with one of the options beyond the paper (``SimConfig.actuator``,
+  ``.load``, ``.noise``), i.e. what each option costs; other loops, so other
+  results ("n/a").
 
 The variants are built by substituting one function of ``jaxsim.kernel`` while the
-kernel is traced, so each differs from the shipped kernel in that one place only.
+kernel is traced (or, for the loop options, one field of the SimConfig), so each
+differs from the shipped kernel in that one place only.
 Prints a table (min over repeats, ns per lane-step, ratio to the shipped kernel,
 whether the results are bit-identical); speed is printed, never asserted.
 """
@@ -28,6 +33,7 @@ os.environ["JAX_ENABLE_X64"] = "1"  # before jax is imported anywhere
 
 import argparse
 import contextlib
+import dataclasses
 import sys
 import time
 
@@ -69,27 +75,37 @@ def _substituted(module, swap):
 
 
 def variants(K, chunk: int):
-    """(label, chunk, unroll, (function name, replacement) or None) per variant."""
+    """(label, chunk, unroll, (function name, replacement) or None, SimConfig fields)
+    per variant."""
     shipped_chunk_step, shipped_accumulate = K.chunk_step, K._accumulate
 
-    def fresh_arrays(c, s, ud, sim, unroll=False, out=None):
-        return shipped_chunk_step(c, s, ud, sim, unroll=unroll, out=None)
+    def fresh_arrays(c, s, ud, sim, unroll=False, out=None, n0=None):
+        return shipped_chunk_step(c, s, ud, sim, unroll=unroll, out=None, n0=n0)
 
     def tail_every_chunk(a, smp, n, c, cfg, with_tail_sum=True):
         return shipped_accumulate(a, smp, n, c, cfg, True)
 
-    def unchecked(c, x1, integral, alive, y_keep, u_keep, ud, sim):
-        x1, y, integral, u = K.step(c, x1, y_keep, integral, y_keep, ud, sim)
-        return x1, integral, alive, y, u
+    def unchecked(c, x1, integral, alive, y_keep, u_keep, ud, sim, load=None, noise=None, ym=None):
+        x1, y, integral, u, _ = K.step(c, x1, y_keep, integral, y_keep, ud, sim)
+        return x1, integral, alive, y, u, None
 
+    import jaxsim
+
+    same = {}
     return [
-        ("shipped", chunk, False, None),
-        ("fresh sample arrays", chunk, False, ("chunk_step", fresh_arrays)),
-        ("tail sum in every chunk", chunk, False, ("_accumulate", tail_every_chunk)),
-        ("no validity check", chunk, False, ("_checked_step", unchecked)),
-        ("unrolled steps", chunk, True, None),
-        ("chunks of 16", 16, False, None),
-        ("chunks of 32", 32, False, None),
+        ("shipped", chunk, False, None, same),
+        ("fresh sample arrays", chunk, False, ("chunk_step", fresh_arrays), same),
+        ("tail sum in every chunk", chunk, False, ("_accumulate", tail_every_chunk), same),
+        ("no validity check", chunk, False, ("_checked_step", unchecked), same),
+        ("unrolled steps", chunk, True, None, same),
+        ("chunks of 16", 16, False, None, same),
+        ("chunks of 32", 32, False, None, same),
+        ("actuator limits", chunk, False, None,
+         {"actuator": jaxsim.Actuator(u_min=-1.0, u_max=3.0)}),
+        ("load disturbance", chunk, False, None,
+         {"load": jaxsim.LoadDisturbance(time=0.5, size=0.2)}),
+        ("measurement noise", chunk, False, None,
+         {"noise": jaxsim.MeasurementNoise(std=0.01, seed=0)}),
     ]
 
 
@@ -120,31 +136,33 @@ def main(argv=None) -> int:
     lag_min = int(lag[idx].min())
 
     compiled = {}
-    for label, chunk, unroll, swap in variants(K, K.CHUNK_CLASSES[-1]):
+    for label, chunk, unroll, swap, options in variants(K, K.CHUNK_CLASSES[-1]):
         if chunk > lag_min:
             print(f"{label}: skipped (chunk {chunk} > the block's smallest delay, {lag_min} samples)")
             continue
-        cfg = K.KernelConfig(sim, config.criteria, chunk=chunk,
+        sim_v = dataclasses.replace(sim, **options)
+        cfg = K.KernelConfig(sim_v, config.criteria, chunk=chunk,
                              buffer_len=K.buffer_length(max_lag, chunk), unroll=unroll)
+        coeffs = c if sim_v.noise is None else c._replace(lane_id=np.arange(args.lanes, dtype=np.uint32))
         with _substituted(K, swap):
             t0 = time.perf_counter()
             exe = jax.jit(lambda c, cfg=cfg: K.score_kernel.__wrapped__(c, cfg),
                           compiler_options=ev.CPU_COMPILER_OPTIONS if ev._on_cpu() else {}
-                          ).lower(c).compile()
+                          ).lower(coeffs).compile()
             compile_s = time.perf_counter() - t0
-        compiled[label] = (exe, compile_s)
+        compiled[label] = (exe, coeffs, compile_s, sim_v == sim)
 
     ref = jax.tree.map(np.asarray, compiled["shipped"][0](c))
     same = {}
-    for label, (exe, _) in compiled.items():
-        out = jax.tree.map(np.asarray, exe(c))
-        same[label] = jax.tree.all(jax.tree.map(
-            lambda x, y: np.array_equal(x, y, equal_nan=True), ref, out))
+    for label, (exe, coeffs, _, same_loop) in compiled.items():
+        out = jax.tree.map(np.asarray, exe(coeffs))
+        same[label] = ("n/a" if not same_loop else "yes" if jax.tree.all(jax.tree.map(
+            lambda x, y: np.array_equal(x, y, equal_nan=True), ref, out)) else "no")
     times = {label: [] for label in compiled}
     for _ in range(args.repeats):
-        for label, (exe, _) in compiled.items():
+        for label, (exe, coeffs, _, _) in compiled.items():
             t0 = time.perf_counter()
-            jax.block_until_ready(exe(c))
+            jax.block_until_ready(exe(coeffs))
             times[label].append(time.perf_counter() - t0)
 
     steps = sim.n_samples - 1
@@ -160,8 +178,7 @@ def main(argv=None) -> int:
     for label, ts in times.items():
         t = min(ts)
         lines.append(f"| {label} | {t * 1e3:.2f} | {t / (steps * args.lanes) * 1e9:.2f} | "
-                     f"{base / t:.3f}x | {'yes' if same[label] else 'no'} | "
-                     f"{compiled[label][1]:.2f} |")
+                     f"{base / t:.3f}x | {same[label]} | {compiled[label][2]:.2f} |")
     text = "\n".join(lines)
     print(text)
     if args.out:

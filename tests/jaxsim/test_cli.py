@@ -50,7 +50,7 @@ GOOD = {"system": "fopdt", "k": "1.2", "t": "20", "tau1": "", "tau2": "", "theta
         "kp": "0.9", "ki": "0.04", "kd": "2"}
 # (row overrides, column the error must name)
 BAD = [({"k": ""}, "k"), ({"theta": "abc"}, "theta"), ({"t": "-5"}, "t"),
-       ({"system": "thirdorder"}, "system")]
+       ({"system": "thirdorder"}, "system"), ({"ki": ""}, "ki")]
 COMPLETIONS = [("P:1.1; I:0.05; D:3", ""), ("I would increase the gain.", ""),
                ("P:1.1; I:0.05; D:3", "true")]
 

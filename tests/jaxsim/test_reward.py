@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+import jaxsim
 from jaxsim import reward as R
 from jaxsim.config import Criteria
 
@@ -504,3 +505,36 @@ def test_integer_inputs_give_float_results():
     close(R.r_stab(True, 40), 0.5 + 10 / 30)
     close(R.gated_reward(True, True, 0), 0.5 + 1 / 4)
     close(R.r_iae(50, 100), math.tanh(1.0))
+
+
+# ------------------------------------------------------------- inputs of evaluate
+
+
+ROW = {"system": ["fopdt"], "k": [1.0], "t": [10.0], "tau1": [np.nan], "tau2": [np.nan],
+       "theta": [2.0], "kp": [1.5], "ki": [0.1], "kd": [0.5]}
+SHORT_CONFIG = jaxsim.EvalConfig(sim=jaxsim.SimConfig(sim_time=200.0, n_samples=2001),
+                                 features=False)
+
+
+def test_an_infinite_previous_iae_is_an_input_error_not_a_nan_reward():
+    ok = jaxsim.evaluate(**ROW, prev_iae=[20.0], config=SHORT_CONFIG)
+    assert -1.0 <= ok["reward"][0] <= 1.0 and ok["failure_reason"][0] == ""
+    with pytest.raises(ValueError, match=r"row 0: column 'prev_iae': must be finite"):
+        jaxsim.evaluate(**ROW, prev_iae=[math.inf], config=SHORT_CONFIG)
+    marked = jaxsim.evaluate(**ROW, prev_iae=np.array([math.inf]), config=SHORT_CONFIG,
+                             errors="mark")
+    assert marked["failure_reason"][0].startswith("invalid_input: ")
+    assert "prev_iae" in marked["failure_reason"][0] and np.isnan(marked["reward"][0])
+
+
+def test_an_empty_gain_cell_is_missing_input_but_a_nan_gain_is_a_candidate():
+    empty = dict(ROW, ki=[""])
+    with pytest.raises(ValueError, match=r"row 0: column 'ki': missing value"):
+        jaxsim.evaluate(**empty, config=SHORT_CONFIG)
+    # The same row with a completion is scored from the completion.
+    text = jaxsim.evaluate(**empty, completion=["P:1.5; I:0.1; D:0.5"], config=SHORT_CONFIG)
+    full = jaxsim.evaluate(**ROW, config=SHORT_CONFIG)
+    assert text["iae"][0] == full["iae"][0]
+    # NaN is a number: an invalid candidate, scored -1 by the sign rule.
+    nan = jaxsim.evaluate(**dict(ROW, ki=[math.nan]), config=SHORT_CONFIG)
+    assert nan["reward"][0] == -1.0 and nan["failure_reason"][0] == "invalid_sign"

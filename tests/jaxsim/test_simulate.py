@@ -482,3 +482,20 @@ def test_longer_chunk_classes_match_reference(mixed):
         jaxsim.EvalConfig(chunk_classes=(2, 4))
     with pytest.raises(ValueError, match="chunk_classes must be powers of two starting at 1"):
         jaxsim.EvalConfig(chunk_classes=(1, 6))
+
+
+def test_one_lane_simulate_refuses_delays_its_delay_line_cannot_hold():
+    sim = jaxsim.SimConfig(sim_time=SHORT_SIM_TIME, n_samples=SHORT_N_SAMPLES)
+    args = (1.0, 10.0, 0.0)
+    gains = (0.3, 0.01, 0.0)
+    with pytest.raises(ValueError, match=r"theta = 60.0 .*max_theta = 50.0"):
+        jaxsim.simulate(*args, 60.0, *gains, sim=sim, max_theta=50.0)
+    with pytest.raises(ValueError, match=r"theta = 0.0 .*chunk = 8"):
+        jaxsim.simulate(*args, 0.0, *gains, sim=sim, max_theta=50.0, chunk=8)
+    # Traced delays cannot be checked on the host: out of range is NaN, not a number
+    # read from the wrong end of the ring buffer.
+    iae = jax.vmap(lambda th: jaxsim.simulate(*args, th, *gains, sim=sim, max_theta=50.0))(
+        jnp.array([5.0, 60.0]))
+    direct = jaxsim.simulate(*args, 5.0, *gains, sim=sim, max_theta=50.0)
+    assert float(iae.iae[0]) == float(direct.iae)
+    assert np.isnan(float(iae.iae[1])) and not bool(iae.finite[1]) and not bool(iae.settled[1])

@@ -157,11 +157,15 @@ BAD_REQUESTS = [
     ),
     (
         lambda: _request(**{"1": _set("prev_iae", -1.0)}),
-        "items[1].prev_iae: -1.0 must be >= 0",
+        "items[1].prev_iae: -1.0 must be finite and >= 0",
     ),
     (
         lambda: _request(**{"1": _set("prev_iae", math.nan)}),
-        "items[1].prev_iae: nan must be >= 0",
+        "items[1].prev_iae: nan must be finite and >= 0",
+    ),
+    (
+        lambda: _request(**{"2": _set("prev_iae", math.inf)}),
+        "items[2].prev_iae: inf must be finite and >= 0",
     ),
 ]
 
