@@ -194,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--sim-time", type=float, default=4000.0, help="horizon in s (default 4000)")
     ev.add_argument("--n-samples", type=int, default=40001,
                     help="samples N including both ends (default 40001, dt = 0.1 s)")
-    ev.add_argument("--setpoint", type=float, default=1.0, help="step setpoint r (default 1)")
+    ev.add_argument("--setpoint", type=float, default=1.0, help="step setpoint r (> 0; default 1)")
     ev.add_argument("--y-bound", type=float, default=3.0,
                     help="a trajectory with |y| above this is invalid (default 3)")
     ev.add_argument("--max-overshoot", type=float, default=15.0,
@@ -242,8 +242,8 @@ def main(argv=None) -> int:
         use_host_devices(args.devices)  # before the first JAX computation
         try:
             from .config import SimConfig
-            SimConfig(sim_time=args.sim_time, n_samples=args.n_samples, y_bound=args.y_bound,
-                      **_loop_options(args))
+            SimConfig(sim_time=args.sim_time, n_samples=args.n_samples, setpoint=args.setpoint,
+                      y_bound=args.y_bound, **_loop_options(args))
         except ValueError as exc:
             raise SystemExit(f"error: {exc}")
         return _evaluate_command(args)

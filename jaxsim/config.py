@@ -103,6 +103,11 @@ class SimConfig:
             raise ValueError(f"SimConfig.n_samples must be >= 2, got {self.n_samples!r}")
         if not self.y_bound > 0:
             raise ValueError(f"SimConfig.y_bound must be > 0, got {self.y_bound!r}")
+        if not (math.isfinite(self.setpoint) and self.setpoint > 0):
+            # S1's overshoot (from the largest sample), t63 (y >= 0.632 r) and e_ss
+            # (relative to r) are defined for a positive step.
+            raise ValueError(f"SimConfig.setpoint must be finite and > 0 (the S1 metrics assume "
+                             f"a positive step), got {self.setpoint!r}")
         for name, kind in (("actuator", Actuator), ("load", LoadDisturbance),
                            ("noise", MeasurementNoise)):
             value = getattr(self, name)

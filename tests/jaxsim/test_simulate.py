@@ -6,6 +6,7 @@ differentiable ``jaxsim.simulate``, ``jax.grad``/``jax.vmap`` and no recompilati
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import importlib
 
@@ -21,6 +22,7 @@ from tests.helpers import (
     concat_lanes,
     random_lanes,
     reference_columns,
+    reference_metrics,
     take_lanes,
 )
 
@@ -499,3 +501,27 @@ def test_one_lane_simulate_refuses_delays_its_delay_line_cannot_hold():
     direct = jaxsim.simulate(*args, 5.0, *gains, sim=sim, max_theta=50.0)
     assert float(iae.iae[0]) == float(direct.iae)
     assert np.isnan(float(iae.iae[1])) and not bool(iae.finite[1]) and not bool(iae.settled[1])
+
+
+@pytest.mark.parametrize("r", [2.0, 0.5])
+def test_a_non_unit_setpoint_matches_the_reference(r):
+    cols = random_lanes(41, 10, theta_max=20.0)
+    config = jaxsim.EvalConfig(sim=dataclasses.replace(SIM, setpoint=r, y_bound=3.0 * r),
+                               max_theta=50.0)
+    ref = reference_columns(cols, sim_time=SIM.sim_time, n_samples=SIM.n_samples, r=r,
+                            y_bound=3.0 * r)
+    _assert_same(_traj(cols, config), ref)
+    out = jaxsim.evaluate(*(cols[c] for c in COLUMNS), config=config)
+    for i in range(len(cols["k"])):
+        m = reference_metrics(ref["time"], ref["y"][i], ref["u"][i], ref["e"][i],
+                              cols["theta"][i], r=r)
+        for name in ("iae", "overshoot_pct", "sse_pct", "settling_time", "t63", "control_rms"):
+            np.testing.assert_allclose(out[name][i], m[name], rtol=1e-10, atol=1e-10,
+                                       err_msg=f"{name}, lane {i}")
+        assert out["crossings"][i] == m["crossings"]
+
+
+@pytest.mark.parametrize("r", [0.0, -1.0, np.inf, np.nan])
+def test_a_setpoint_the_metrics_are_not_defined_for_is_refused(r):
+    with pytest.raises(ValueError, match="SimConfig.setpoint must be finite and > 0"):
+        jaxsim.SimConfig(setpoint=r)
