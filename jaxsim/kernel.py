@@ -317,9 +317,10 @@ def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype,
 
 
 def _lane_ids(lane_ids, lanes: int) -> np.ndarray:
+    """The noise streams as uint32 (``evaluate`` checks the user's ``noise_stream``)."""
     ids = np.arange(lanes) if lane_ids is None else np.asarray(lane_ids)
-    if ids.shape != (lanes,) or ids.dtype.kind not in "iu" or np.any(ids < 0) or np.any(ids >= 2**32):
-        raise ValueError(f"lane_ids must be {lanes} integers in [0, 2**32), got {lane_ids!r}")
+    if ids.shape != (lanes,):
+        raise ValueError(f"lane_ids must have one entry per lane ({lanes}), got shape {ids.shape}")
     return ids.astype(np.uint32)
 
 
