@@ -538,14 +538,14 @@ def _has_text(v) -> bool:
     return isinstance(v, str)
 
 
-def _empty_cells(values, n: int) -> np.ndarray:
-    """Entries of a column that hold nothing: None or a blank string (the whole column
-    when it is not given). Numbers, NaN included, are values."""
+def _empty_cells(name: str, values, n: int) -> np.ndarray:
+    """Entries of column ``name`` that hold nothing: None or a blank string (the whole
+    column when it is not given). Numbers, NaN included, are values."""
     if values is None:
         return np.ones(n, bool)
     if isinstance(values, np.ndarray) and values.dtype.kind in "fiub":
         return np.zeros(n, bool)
-    arr = column_values("gains", values, n)
+    arr = column_values(name, values, n)
     return np.array([v is None or (isinstance(v, str) and not v.strip()) for v in arr], bool)
 
 
@@ -606,7 +606,7 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
     # missing input (a NaN gain is a candidate, and fails the sign rule).
     has_text = np.array([_has_text(v) for v in texts], bool)
     for name, values in (("kp", kp), ("ki", ki), ("kd", kd)):
-        for i in np.flatnonzero(_empty_cells(values, n) & ~has_text):
+        for i in np.flatnonzero(_empty_cells(name, values, n) & ~has_text):
             row_errors.append(RowError(int(i), name, "missing value (a row without a completion "
                                                      "is scored from kp, ki and kd)"))
     row_errors.sort(key=lambda e: e.row)
@@ -620,7 +620,7 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
     parsed = np.ones(n, bool)
     r_fmt = np.ones(n)  # a numeric triplet is canonical by construction
     cand = Gains(*(np.array(a, np.float64) for a in gains))
-    for i in np.flatnonzero(np.array([_has_text(v) for v in texts])):
+    for i in np.flatnonzero(has_text):
         p = _parsing.parse_completion(texts[i], truncated=bool(trunc[i]))
         parsed[i], r_fmt[i] = p.parsed, p.r_fmt
         cand.kp[i], cand.ki[i], cand.kd[i] = p.kp, p.ki, p.kd
