@@ -19,21 +19,14 @@ import scipy.stats
 
 import jaxsim
 from jaxsim import kernel
-from tests.helpers import (
-    SHORT_N_SAMPLES,
-    SHORT_SIM_TIME,
-    TOL,
-    concat_lanes,
-    random_lanes,
-    reference_columns,
-    reference_metrics,
-    take_lanes,
-)
+from jaxsim.evaluate import INPUT_COLUMNS as COLUMNS
+from tests import helpers as H
+from tests.helpers import concat_lanes, random_lanes, reference_metrics, take_lanes
 
+SHORT_SIM_TIME, SHORT_N_SAMPLES = H.SHORT_SIM_TIME, H.SHORT_N_SAMPLES
 SIM = jaxsim.SimConfig(sim_time=SHORT_SIM_TIME, n_samples=SHORT_N_SAMPLES)
-COLUMNS = ("system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd")
 ATOL = 1e-12
-RTOL, _ = TOL[np.dtype("float64")]
+RTOL, _ = H.TOL[np.dtype("float64")]
 
 
 def _lanes() -> dict:
@@ -54,7 +47,7 @@ def _trajectories(cols: dict, config: jaxsim.EvalConfig, **kw):
 
 
 def _reference(cols: dict, **options) -> dict:
-    return reference_columns(cols, sim_time=SHORT_SIM_TIME, n_samples=SHORT_N_SAMPLES, **options)
+    return H.reference_columns(cols, sim_time=SHORT_SIM_TIME, n_samples=SHORT_N_SAMPLES, **options)
 
 
 def _assert_matches_reference(cols: dict, config: jaxsim.EvalConfig, ref: dict):
