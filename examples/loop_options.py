@@ -71,14 +71,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     return a
 
 
-def loop_configs(args, k: float) -> list[tuple[str, object]]:
+def loop_configs(args) -> list[tuple[str, object]]:
     """(label, SimConfig) of every loop shown: the paper's, then one option each."""
     import jaxsim
 
     base = jaxsim.SimConfig(sim_time=args.sim_time, n_samples=args.n_samples)
-    u_ss = base.setpoint / k  # the steady-state input
     load_time = args.sim_time / 2 if args.load_time is None else args.load_time
-    limits = {"u_min": 0.0, "u_max": args.u_max * u_ss}
+    # Limits and load in units of the steady-state input r/K (relative=True).
+    limits = {"u_min": 0.0, "u_max": args.u_max, "relative": True}
     return [
         ("paper loop (S2)", base),
         (f"u in [0, {args.u_max:g} r/K], anti-windup",
@@ -86,7 +86,8 @@ def loop_configs(args, k: float) -> list[tuple[str, object]]:
         (f"u in [0, {args.u_max:g} r/K], no anti-windup",
          dataclasses.replace(base, actuator=jaxsim.Actuator(**limits, anti_windup="none"))),
         (f"load {args.load_size:+g} r/K at {load_time:g} s",
-         dataclasses.replace(base, load=jaxsim.LoadDisturbance(load_time, args.load_size * u_ss))),
+         dataclasses.replace(base, load=jaxsim.LoadDisturbance(load_time, args.load_size,
+                                                               relative=True))),
         (f"measurement noise {args.noise_std:g} r",
          dataclasses.replace(base, noise=jaxsim.MeasurementNoise(args.noise_std * base.setpoint,
                                                                  seed=args.seed))),
@@ -104,7 +105,7 @@ def run(args):
     col = columns(cases, gains=args.gains)
     names = ("system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd")
     results = []
-    for label, sim in loop_configs(args, float(col["k"][0])):
+    for label, sim in loop_configs(args):
         tr = jaxsim.simulate_trajectories(*(col[c] for c in names), config=sim, decimate=10)
         m = jaxsim.evaluate(*(col[c] for c in names), config=jaxsim.EvalConfig(sim=sim))
         results.append((label, tr, {key: m[key][0] for key in

@@ -56,7 +56,8 @@ scored normally.
 beyond the paper's loop (all off by default): --u-min/--u-max clip the control the
 plant receives (with --anti-windup clamp, the integral holds while the control is
 beyond a limit and the error pushes further out); --load-time/--load-size add a step
-load to the plant input; --noise-std adds white Gaussian noise to the output the
+load to the plant input (--relative: limits and load in units of each row's r/K);
+--noise-std adds white Gaussian noise to the output the
 controller measures (row i of the file gets noise stream i of --noise-seed). The
 metrics are those of the process output; the stability columns stay the linear
 analysis of S5.1.
@@ -98,11 +99,13 @@ def _loop_options(args) -> dict:
     if args.u_min is not None or args.u_max is not None:
         options["actuator"] = Actuator(
             u_min=-math.inf if args.u_min is None else args.u_min,
-            u_max=math.inf if args.u_max is None else args.u_max, anti_windup=args.anti_windup)
+            u_max=math.inf if args.u_max is None else args.u_max, anti_windup=args.anti_windup,
+            relative=args.relative)
     if (args.load_time is None) != (args.load_size is None):
         raise ValueError("--load-time and --load-size go together")
     if args.load_time is not None:
-        options["load"] = LoadDisturbance(time=args.load_time, size=args.load_size)
+        options["load"] = LoadDisturbance(time=args.load_time, size=args.load_size,
+                                          relative=args.relative)
     if args.noise_std is not None:
         options["noise"] = MeasurementNoise(std=args.noise_std, seed=args.noise_seed)
     return options
@@ -217,6 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="time in s from which a step load disturbance enters the plant input")
     ev.add_argument("--load-size", type=float, default=None,
                     help="size of that load, in units of u (with --load-time)")
+    ev.add_argument("--relative", action="store_true",
+                    help="--u-min, --u-max and --load-size in units of each row's steady-state "
+                         "input r/K (one setting for processes of any gain)")
     ev.add_argument("--noise-std", type=float, default=None,
                     help="standard deviation of white measurement noise on y (default: none)")
     ev.add_argument("--noise-seed", type=int, default=0,

@@ -21,12 +21,15 @@ class Actuator:
     The recorded control u and its RMS are the actuator's output. ``anti_windup``:
     "clamp" (conditional integration: the integral holds at a step where the
     unclipped control lies beyond a limit and the error drives it further out) or
-    "none" (the integral winds up).
+    "none" (the integral winds up). ``relative``: the limits are in units of each
+    lane's steady-state input r/K (u_max = 1.2: 20 % above what holds y at r), so
+    one setting fits a batch of processes of any gain.
     """
 
     u_min: float = -math.inf
     u_max: float = math.inf
     anti_windup: str = "clamp"
+    relative: bool = False
 
     def __post_init__(self) -> None:
         if math.isnan(self.u_min) or math.isnan(self.u_max) or not self.u_min < self.u_max:
@@ -39,11 +42,13 @@ class Actuator:
 
 @dataclasses.dataclass(frozen=True)
 class LoadDisturbance:
-    """A step load disturbance: ``size`` (in units of u) is added to the plant input
-    of every Euler step that starts at or after ``time`` s (from t_{n-1} >= time on)."""
+    """A step load disturbance: ``size`` (in units of u, or with ``relative`` of each
+    lane's steady-state input r/K) is added to the plant input of every Euler step
+    that starts at or after ``time`` s (from t_{n-1} >= time on)."""
 
     time: float
     size: float
+    relative: bool = False
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.time) and self.time >= 0):

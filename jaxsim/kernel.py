@@ -37,12 +37,14 @@ Beyond the paper's loop, three options of ``SimConfig`` enter :func:`step` and
 nowhere else (None, the default, compiles exactly the paper's kernel):
 
 * ``actuator``: the plant and the delay line receive clip(u, u_min, u_max), and the
-  recorded u is the clipped one. Anti-windup "clamp" is conditional integration:
+  recorded u is the clipped one; the limits are per lane (``LaneCoeffs.u_lo``,
+  ``u_hi``), scaled by r/K when relative. Anti-windup "clamp" is conditional integration:
   at a step where the unclipped u lies beyond a limit and the controller's error
   drives it further out, the integral keeps its previous value (u recomputed with
   it, then clipped).
-* ``load``: a step load of ``size`` added to the plant input of every Euler step
-  n-1 -> n with t_{n-1} >= ``time``.
+* ``load``: a step load of ``size`` (per lane, ``LaneCoeffs.load``; times r/K when
+  relative) added to the plant input of every Euler step n-1 -> n with
+  t_{n-1} >= ``time``.
 * ``noise``: the controller measures y_m[n] = y[n] + std w[n] (n = 0 included) and
   acts on e_m = r - y_m (proportional, integral and derivative terms); y, e = r - y
   and the metrics stay those of the process. w[n] of a lane is a function of
@@ -52,13 +54,13 @@ nowhere else (None, the default, compiles exactly the paper's kernel):
 What costs time on a CPU. ``python -m benchmark.perf.kernel_variants`` times this
 kernel against variants of itself in one process (one 128-lane block on one core).
 The chunk's steps are a loop that writes each sample once: unrolled, every fused
-loop consuming the chain re-evaluates it (0.76-0.78x; ``KernelConfig.unroll`` keeps the
+loop consuming the chain re-evaluates it (0.76-0.79x; ``KernelConfig.unroll`` keeps the
 straight-line form for accelerators, where each fused loop is a kernel launch). The
 loop writes over the previous chunk's sample arrays, carried in the scan state
 (filling two new arrays per chunk is 2-5 % slower), and the chunks before the
 steady-state tail run in a scan of their own without the tail sum (0-2 %). The
 validity check and freeze of S2 cost 6-10 % in all; chunks of 16 and 32 are 0.94-0.97x
-and 0.65-0.67x. A scan runs fast only when XLA compiles the whole loop into one function
+and 0.65-0.68x. A scan runs fast only when XLA compiles the whole loop into one function
 (``jaxsim.host`` lifts the size limit for that); otherwise each fused loop of the
 body is dispatched on every iteration. Blocks of 128 lanes per core (buffers in L2)
 are the best trade-off measured.
@@ -130,6 +132,9 @@ class LaneCoeffs(NamedTuple):
     kd_dt: jax.Array  # [lanes], Kd/dt
     k_theta: jax.Array  # [lanes], int32: first sample index k with k dt >= θ
     lane_id: jax.Array | None = None  # [lanes], uint32 noise stream (only with SimConfig.noise)
+    u_lo: jax.Array | None = None  # [lanes], actuator limits (only with SimConfig.actuator)
+    u_hi: jax.Array | None = None
+    load: jax.Array | None = None  # [lanes], load step size (only with SimConfig.load)
 
 
 class LoopState(NamedTuple):
@@ -202,10 +207,10 @@ def step(c: LaneCoeffs, x1, y, integral, ym_prev, ud, sim: SimConfig, load=None,
         if act.anti_windup == "clamp":
             # Conditional integration: hold the integral while the unclipped control
             # is beyond a limit and the error pushes it further out (Ki >= 0).
-            winding = ((u > act.u_max) & (e > 0)) | ((u < act.u_min) & (e < 0))
+            winding = ((u > c.u_hi) & (e > 0)) | ((u < c.u_lo) & (e < 0))
             i_new = jnp.where(winding, integral, i_new)
             u = c.kp * e + c.ki * i_new + c.kd_dt * (e - (r - ym_prev))
-        u = jnp.clip(u, jnp.asarray(act.u_min, dtype), jnp.asarray(act.u_max, dtype))
+        u = jnp.clip(u, c.u_lo, c.u_hi)
     return x1, y_new, i_new, u, ym
 
 
@@ -250,13 +255,34 @@ def gaussian_from_bits(h):
     return math.sqrt(2.0) * jax.lax.erf_inv((k + 0.5) * (2.0 ** -22) - 1.0)
 
 
-def load_at(n, sim: SimConfig, dtype):
+def load_at(n, c: LaneCoeffs, sim: SimConfig):
     """The load disturbance entering the Euler step to sample ``n`` (None without one):
-    ``size`` once the step starts at t_{n-1} >= time."""
+    each lane's ``c.load`` once the step starts at t_{n-1} >= time."""
     if sim.load is None:
         return None
     first = sim.first_sample_at(sim.load.time) + 1  # the first n with t_{n-1} >= time
-    return jnp.where(n >= first, jnp.asarray(sim.load.size, dtype), jnp.zeros((), dtype))
+    return jnp.where(n >= first, c.load, jnp.zeros_like(c.load))
+
+
+class OptionValues(NamedTuple):
+    """Per-lane values of the loop options (None where the option is off)."""
+
+    u_lo: object
+    u_hi: object
+    load: object
+
+
+def option_values(k, sim: SimConfig, xp=np) -> OptionValues:
+    """Actuator limits and load size per lane from the process gains ``k``: the
+    options' values, times r/K where they are relative (NumPy or ``jax.numpy``)."""
+    act, load = sim.actuator, sim.load
+    scale = lambda relative: sim.setpoint / k if relative else xp.ones_like(k)
+    lo = hi = size = None
+    if act is not None:
+        lo, hi = act.u_min * scale(act.relative), act.u_max * scale(act.relative)
+    if load is not None:
+        size = load.size * scale(load.relative)
+    return OptionValues(lo, hi, size)
 
 
 class DelayWeights(NamedTuple):
@@ -308,11 +334,15 @@ def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype,
     # from the host, instead of resharding arrays committed to the first device.
     f = lambda a: np.asarray(a, np.float64).astype(np.dtype(dtype))
     i32 = lambda a: np.where(np.isfinite(a), a, 0).astype(np.int32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        opt = option_values(np.asarray(plants.k, np.float64), sim)
+    opt = OptionValues(*(None if v is None else f(v) for v in opt))
     return LaneCoeffs(
         k=f(plants.k), a1=f(a1), a2=f(a2), sopdt=np.asarray(sopdt),
         w0=f(weights.w0), w1=f(weights.w1), w_first=f(weights.w_first), lag=weights.lag,
         kp=f(gains.kp), ki=f(gains.ki), kd_dt=f(kd_dt), k_theta=i32(k_theta),
         lane_id=None if sim.noise is None else _lane_ids(lane_ids, theta.shape[0]),
+        u_lo=opt.u_lo, u_hi=opt.u_hi, load=opt.load,
     )
 
 
@@ -368,7 +398,7 @@ def chunk_step(c: LaneCoeffs, s: LoopState, ud, sim: SimConfig, unroll: bool = F
     # Beyond the paper's loop: this chunk's noise, drawn at once, and each step's load.
     noise = (None if sim.noise is None else
              noise_samples(c.lane_id, n0 + jnp.arange(length, dtype=jnp.int32), sim.noise, dtype))
-    load = (lambda j: None) if sim.load is None else (lambda j: load_at(n0 + j, sim, dtype))
+    load = (lambda j: None) if sim.load is None else (lambda j: load_at(n0 + j, c, sim))
     if unroll:
         x1, integral, alive, y_keep, u_keep, ym = s.x1, s.integral, s.alive, s.y, s.u, s.ym
         ys, us = [], []
@@ -457,7 +487,7 @@ def _initial(c: LaneCoeffs, cfg: KernelConfig, dtype):
         ym0 = noise_samples(c.lane_id, jnp.zeros(1, jnp.int32), sim.noise, dtype)[0]
         u0 = c.kp * (r - ym0)
     if sim.actuator is not None:
-        u0 = jnp.clip(u0, jnp.asarray(sim.actuator.u_min, dtype), jnp.asarray(sim.actuator.u_max, dtype))
+        u0 = jnp.clip(u0, c.u_lo, c.u_hi)
     state = LoopState(zero, zero, zero, r, u0, jnp.ones(lanes, bool), ym0)
     acc = Accumulators(zero, jnp.full(lanes, -jnp.inf, dtype), jnp.full(lanes, jnp.inf, dtype),
                        zero, zero, jnp.full(lanes, -1, jnp.int32), jnp.zeros(lanes, jnp.int32),

@@ -52,12 +52,14 @@ def _coeffs(k, tau1, tau2, theta, kp, ki, kd, sim: SimConfig, noise_stream=0) ->
     k_theta = jnp.where((lag - 1) * dt >= theta, lag - 1, lag)
     k_theta = jnp.where(k_theta * dt >= theta, k_theta, k_theta + 1)
     one = lambda x: jnp.reshape(x, (1,))
+    opt = _sim.option_values(k, sim, jnp)
     return _sim.LaneCoeffs(
         k=one(k), a1=one(dt / tau1), a2=one(a2), sopdt=one(sopdt),
         w0=one(weights.w0), w1=one(weights.w1), w_first=one(weights.w_first),
         lag=one(weights.lag),
         kp=one(kp), ki=one(ki), kd_dt=one(kd / dt), k_theta=one(k_theta.astype(jnp.int32)),
-        lane_id=None if sim.noise is None else one(jnp.asarray(noise_stream, jnp.uint32)))
+        lane_id=None if sim.noise is None else one(jnp.asarray(noise_stream, jnp.uint32)),
+        **{name: None if v is None else one(v) for name, v in opt._asdict().items()})
 
 
 def simulate(k, tau1, tau2, theta, kp, ki, kd, *, sim: SimConfig = SimConfig(),

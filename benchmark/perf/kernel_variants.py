@@ -101,9 +101,9 @@ def variants(K, chunk: int):
         ("chunks of 16", 16, False, None, same),
         ("chunks of 32", 32, False, None, same),
         ("actuator limits", chunk, False, None,
-         {"actuator": jaxsim.Actuator(u_min=-1.0, u_max=3.0)}),
+         {"actuator": jaxsim.Actuator(u_min=0.0, u_max=1.5, relative=True)}),
         ("load disturbance", chunk, False, None,
-         {"load": jaxsim.LoadDisturbance(time=0.5, size=0.2)}),
+         {"load": jaxsim.LoadDisturbance(time=0.5, size=-0.2, relative=True)}),
         ("measurement noise", chunk, False, None,
          {"noise": jaxsim.MeasurementNoise(std=0.01, seed=0)}),
     ]
@@ -130,8 +130,8 @@ def main(argv=None) -> int:
     lag = K.delay_lag(plants.theta, sim)
     start = pool // 4
     idx = np.argsort(lag, kind="stable")[start:start + args.lanes]
-    c = K.lane_coeffs(ev._padded(plants, idx, args.lanes), ev._padded(gains, idx, args.lanes),
-                      sim, np.float64)
+    block = (ev._padded(plants, idx, args.lanes), ev._padded(gains, idx, args.lanes))
+    c = K.lane_coeffs(*block, sim, np.float64)
     max_lag = int(K.delay_lag(np.array([MAX_THETA]), sim)[0])
     lag_min = int(lag[idx].min())
 
@@ -143,7 +143,7 @@ def main(argv=None) -> int:
         sim_v = dataclasses.replace(sim, **options)
         cfg = K.KernelConfig(sim_v, config.criteria, chunk=chunk,
                              buffer_len=K.buffer_length(max_lag, chunk), unroll=unroll)
-        coeffs = c if sim_v.noise is None else c._replace(lane_id=np.arange(args.lanes, dtype=np.uint32))
+        coeffs = c if sim_v == sim else K.lane_coeffs(*block, sim_v, np.float64)
         with _substituted(K, swap):
             t0 = time.perf_counter()
             exe = jax.jit(lambda c, cfg=cfg: K.score_kernel.__wrapped__(c, cfg),

@@ -80,6 +80,23 @@ def test_actuator_limits_match_the_reference(anti_windup):
     assert tr.finite[2]
 
 
+def test_relative_limits_and_load_scale_with_each_lanes_steady_state_input():
+    cols = _lanes()
+    relative = _config(actuator=jaxsim.Actuator(0.0, 1.3, relative=True),
+                       load=jaxsim.LoadDisturbance(60.0, -0.25, relative=True))
+    batch = _trajectories(cols, relative)
+    u_hi = 1.3 * (SIM.setpoint / np.asarray(cols["k"]))
+    assert np.any(batch.u == u_hi[:, None])  # the upper limit binds somewhere
+    for i in (0, 3, 4, 9):
+        u_ss = SIM.setpoint / cols["k"][i]
+        absolute = _config(actuator=jaxsim.Actuator(0.0 * u_ss, 1.3 * u_ss),
+                           load=jaxsim.LoadDisturbance(60.0, -0.25 * u_ss))
+        one = _trajectories(take_lanes(cols, [i]), absolute)
+        np.testing.assert_array_equal(one.u[0], batch.u[i])
+        np.testing.assert_array_equal(one.y[0], batch.y[i])
+        assert np.max(batch.u[i]) <= 1.3 * u_ss
+
+
 def test_conditional_integration_reduces_the_overshoot_of_a_saturated_loop():
     # A PI loop that saturates for a long time: its integral winds up without
     # anti-windup and the output overshoots far more.
@@ -245,7 +262,8 @@ def test_option_types_and_noise_streams_are_checked():
         jaxsim.evaluate(*(cols[c] for c in COLUMNS), config=config, noise_stream=[1, -2])
 
 
-def test_cli_options_match_the_api_across_row_blocks(tmp_path):
+@pytest.mark.parametrize("relative", [False, True])
+def test_cli_options_match_the_api_across_row_blocks(tmp_path, relative):
     cols = take_lanes(_lanes(), np.arange(5))
     path = tmp_path / "in.csv"
     with open(path, "w", newline="") as fh:
@@ -259,12 +277,12 @@ def test_cli_options_match_the_api_across_row_blocks(tmp_path):
            "--sim-time", str(SHORT_SIM_TIME), "--n-samples", str(SHORT_N_SAMPLES),
            "--u-min", "-0.2", "--u-max", "1.5", "--anti-windup", "none",
            "--load-time", "60", "--load-size", "0.25", "--noise-std", "0.01", "--noise-seed", "3",
-           "--block-rows", "2"]
+           "--block-rows", "2"] + (["--relative"] if relative else [])
     subprocess.run(cmd, check=True, capture_output=True, text=True)
     with open(out_path, newline="") as fh:
         rows = list(csv.DictReader(fh))
-    sim = dataclasses.replace(SIM, actuator=jaxsim.Actuator(-0.2, 1.5, "none"),
-                              load=jaxsim.LoadDisturbance(60.0, 0.25),
+    sim = dataclasses.replace(SIM, actuator=jaxsim.Actuator(-0.2, 1.5, "none", relative=relative),
+                              load=jaxsim.LoadDisturbance(60.0, 0.25, relative=relative),
                               noise=jaxsim.MeasurementNoise(0.01, seed=3))
     api = jaxsim.evaluate(*(cols[c] for c in COLUMNS), config=jaxsim.EvalConfig(sim=sim))
     np.testing.assert_allclose([float(r["iae"]) for r in rows], api["iae"], rtol=1e-12)
