@@ -8,7 +8,6 @@ index (n-1) - theta/dt, linear interpolation, zero before the history exists).
 
 from __future__ import annotations
 
-
 import numpy as np
 import scipy.signal
 
@@ -184,3 +183,15 @@ def reference_columns(cols: dict, **kwargs) -> dict:
     tau2 = np.where(sopdt, cols["tau2"], 1.0)
     return reference_simulate(cols["system"], cols["k"], t, tau1, tau2, cols["theta"],
                               cols["kp"], cols["ki"], cols["kd"], **kwargs)
+
+
+def load_example(name: str):
+    """``examples/<name>.py`` imported as a module (the examples are scripts, not a package)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"{name}_example", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

@@ -1,19 +1,13 @@
 """examples/gain_map.py: a small grid end to end, and its input validation."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "gain_map.py"
+from tests.helpers import load_example
 
 
 def _example():
-    spec = importlib.util.spec_from_file_location("gain_map_example", EXAMPLE)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_example("gain_map")
 
 
 def test_gain_map_writes_a_png(tmp_path, capsys):

@@ -1,20 +1,14 @@
 """examples/loop_options.py: a short horizon end to end (PNG and table), and its
 input validation."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "loop_options.py"
+from tests.helpers import load_example
 
 
 def _example():
-    spec = importlib.util.spec_from_file_location("loop_options_example", EXAMPLE)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_example("loop_options")
 
 
 def test_loop_options_example_writes_a_png_and_a_table(tmp_path, capsys):
