@@ -125,14 +125,6 @@ class SimConfig:
         """Sampling interval in s."""
         return self.sim_time / (self.n_samples - 1)
 
-    def first_sample_at(self, t: float) -> int:
-        """The first sample index n with n dt >= t (the same float product as t_n = n dt)."""
-        dt = self.dt
-        n = math.ceil(t / dt)
-        if n > 0 and (n - 1) * dt >= t:
-            n -= 1
-        return n if n * dt >= t else n + 1
-
     @property
     def setpoint_scale(self) -> float:
         """s_r = max(|r|, 1e-12) of S1."""

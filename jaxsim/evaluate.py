@@ -349,7 +349,8 @@ def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, mode: str, 
     ``lane_ids``: each lane's measurement-noise stream (default: its index).
     """
     lag = _sim.delay_lag(plants.theta, config.sim)
-    lane_ids = _stream_ids(lane_ids, plants.k.shape[0])
+    # Noise streams only where there is noise (the kernels read them nowhere else).
+    lane_ids = _stream_ids(lane_ids, plants.k.shape[0]) if config.sim.noise is not None else None
     if config.max_theta is not None and np.any(plants.theta > config.max_theta):
         bad = int(np.flatnonzero(plants.theta > config.max_theta)[0])
         raise ValueError(f"theta = {plants.theta[bad]!r} at lane {bad} exceeds "
@@ -366,7 +367,8 @@ def _run_lanes(plants: PlantBatch, gains: Gains, config: EvalConfig, mode: str, 
             for idx in _blocks(group, buckets):
                 block_dev, size = _block_shape(_bucket(len(idx), buckets), n_dev)
                 coeffs = _sim.lane_coeffs(_padded(plants, idx, size), _padded(gains, idx, size),
-                                          config.sim, dtype, lane_ids[_padded_index(idx, size)])
+                                          config.sim, dtype,
+                                          None if lane_ids is None else lane_ids[_padded_index(idx, size)])
                 yield idx, _executable(cfg, block_dev, mode, coeffs)(coeffs)  # asynchronous
 
     # Trajectory blocks are fetched as soon as they are launched (each holds

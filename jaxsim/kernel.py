@@ -201,7 +201,8 @@ def step(c: LaneCoeffs, x1, y, integral, ym_prev, ud, sim: SimConfig, load=None,
     ym = y_new if noise is None else y_new + noise
     e = r - ym
     i_new = integral + e * jnp.asarray(sim.dt, dtype)
-    u = c.kp * e + c.ki * i_new + c.kd_dt * (e - (r - ym_prev))
+    pid = lambda i: c.kp * e + c.ki * i + c.kd_dt * (e - (r - ym_prev))
+    u = pid(i_new)
     act = sim.actuator
     if act is not None:
         if act.anti_windup == "clamp":
@@ -209,7 +210,7 @@ def step(c: LaneCoeffs, x1, y, integral, ym_prev, ud, sim: SimConfig, load=None,
             # is beyond a limit and the error pushes it further out (Ki >= 0).
             winding = ((u > c.u_hi) & (e > 0)) | ((u < c.u_lo) & (e < 0))
             i_new = jnp.where(winding, integral, i_new)
-            u = c.kp * e + c.ki * i_new + c.kd_dt * (e - (r - ym_prev))
+            u = pid(i_new)
         u = jnp.clip(u, c.u_lo, c.u_hi)
     return x1, y_new, i_new, u, ym
 
@@ -255,12 +256,22 @@ def gaussian_from_bits(h):
     return math.sqrt(2.0) * jax.lax.erf_inv((k + 0.5) * (2.0 ** -22) - 1.0)
 
 
+def first_sample_index(t, dt, xp=np):
+    """The first sample index k with k dt >= t, using the same float product as
+    t_k = k dt (a non-finite t gives 1), as floats; NumPy or ``jax.numpy`` as ``xp``."""
+    k = xp.ceil(t / dt)
+    k = xp.where(xp.isfinite(k), k, 0.0)
+    k = xp.where((k - 1) * dt >= t, k - 1, k)
+    return xp.where(k * dt >= t, k, k + 1)
+
+
 def load_at(n, c: LaneCoeffs, sim: SimConfig):
     """The load disturbance entering the Euler step to sample ``n`` (None without one):
     each lane's ``c.load`` once the step starts at t_{n-1} >= time."""
     if sim.load is None:
         return None
-    first = sim.first_sample_at(sim.load.time) + 1  # the first n with t_{n-1} >= time
+    # The first n with t_{n-1} >= time.
+    first = int(first_sample_index(sim.load.time, sim.dt)) + 1
     return jnp.where(n >= first, c.load, jnp.zeros_like(c.load))
 
 
@@ -319,17 +330,13 @@ def lane_coeffs(plants: PlantBatch, gains: Gains, sim: SimConfig, dtype,
     theta = np.asarray(plants.theta, np.float64)
     delay = theta / dt
     weights = delay_weights(delay)
-    lag = np.ceil(delay)
     tau2 = np.asarray(plants.tau2, np.float64)
     sopdt = tau2 > 0
     with np.errstate(divide="ignore", invalid="ignore"):
         a1 = dt / np.asarray(plants.tau1, np.float64)
         a2 = np.where(sopdt, dt / np.where(sopdt, tau2, 1.0), 0.0)
         kd_dt = np.asarray(gains.kd, np.float64) / dt
-    # First sample k with k*dt >= θ, with the same float products as t_k = k dt.
-    k_theta = np.where(np.isfinite(lag), lag, 0.0)
-    k_theta = np.where((k_theta - 1) * dt >= theta, k_theta - 1, k_theta)
-    k_theta = np.where(k_theta * dt >= theta, k_theta, k_theta + 1)
+    k_theta = first_sample_index(theta, dt)
     # NumPy out: a (sharded) executable then copies each device's shard straight
     # from the host, instead of resharding arrays committed to the first device.
     f = lambda a: np.asarray(a, np.float64).astype(np.dtype(dtype))
@@ -399,13 +406,13 @@ def chunk_step(c: LaneCoeffs, s: LoopState, ud, sim: SimConfig, unroll: bool = F
     noise = (None if sim.noise is None else
              noise_samples(c.lane_id, n0 + jnp.arange(length, dtype=jnp.int32), sim.noise, dtype))
     load = (lambda j: None) if sim.load is None else (lambda j: load_at(n0 + j, c, sim))
+    noise_at = lambda j: None if noise is None else noise[j]
     if unroll:
         x1, integral, alive, y_keep, u_keep, ym = s.x1, s.integral, s.alive, s.y, s.u, s.ym
         ys, us = [], []
         for j in range(length):
             x1, integral, alive, y_keep, u_keep, ym = _checked_step(
-                c, x1, integral, alive, y_keep, u_keep, ud[j], sim, load(j),
-                None if noise is None else noise[j], ym)
+                c, x1, integral, alive, y_keep, u_keep, ud[j], sim, load(j), noise_at(j), ym)
             ys.append(y_keep)
             us.append(u_keep)
         y_all, u_all = jnp.stack(ys), jnp.stack(us)
@@ -413,7 +420,7 @@ def chunk_step(c: LaneCoeffs, s: LoopState, ud, sim: SimConfig, unroll: bool = F
         def one(j, carry):
             *st, ym, y_all, u_all = carry
             x1, integral, alive, y_keep, u_keep, ym = _checked_step(
-                c, *st, ud[j], sim, load(j), None if noise is None else noise[j], ym)
+                c, *st, ud[j], sim, load(j), noise_at(j), ym)
             y_all = jax.lax.dynamic_update_index_in_dim(y_all, y_keep, j, 0)
             u_all = jax.lax.dynamic_update_index_in_dim(u_all, u_keep, j, 0)
             return x1, integral, alive, y_keep, u_keep, ym, y_all, u_all

@@ -46,11 +46,9 @@ def _coeffs(k, tau1, tau2, theta, kp, ki, kd, sim: SimConfig, noise_stream=0) ->
     dt = sim.dt
     delay = theta / dt
     weights = _sim.delay_weights(delay, jnp)
-    lag = jnp.ceil(delay)
     sopdt = tau2 > 0
     a2 = jnp.where(sopdt, dt / jnp.where(sopdt, tau2, 1.0), 0.0)
-    k_theta = jnp.where((lag - 1) * dt >= theta, lag - 1, lag)
-    k_theta = jnp.where(k_theta * dt >= theta, k_theta, k_theta + 1)
+    k_theta = _sim.first_sample_index(theta, dt, jnp)
     one = lambda x: jnp.reshape(x, (1,))
     opt = _sim.option_values(k, sim, jnp)
     return _sim.LaneCoeffs(
@@ -89,8 +87,7 @@ def simulate(k, tau1, tau2, theta, kp, ki, kd, *, sim: SimConfig = SimConfig(),
         raise ValueError(f"chunk must be >= 1, got {chunk!r}")
     if not isinstance(theta, jax.core.Tracer):
         values = np.atleast_1d(np.asarray(theta, np.float64))
-        lag = _sim.delay_lag(values, sim)
-        bad = (values > max_theta) | (np.maximum(lag, 1) < chunk)
+        bad = ~_delay_fits(values, sim, max_theta, chunk, np)
         if np.any(bad):
             raise ValueError(
                 f"theta = {float(values[np.argmax(bad)])!r} is outside what this call can simulate: "
@@ -98,6 +95,12 @@ def simulate(k, tau1, tau2, theta, kp, ki, kd, *, sim: SimConfig = SimConfig(),
                 f"max(ceil(theta/dt), 1) >= chunk = {chunk!r}")
     return _simulate(k, tau1, tau2, theta, kp, ki, kd, sim=sim, criteria=criteria,
                      max_theta=max_theta, chunk=chunk, noise_stream=noise_stream)
+
+
+def _delay_fits(theta, sim: SimConfig, max_theta: float, chunk: int, xp):
+    """Whether the delay line of ``max_theta`` holds ``theta`` and a chunk fits in it:
+    theta <= max_theta and max(ceil(theta/dt), 1) >= chunk (NumPy or ``jax.numpy``)."""
+    return (theta <= max_theta) & (xp.maximum(xp.ceil(theta / sim.dt), 1) >= chunk)
 
 
 @functools.partial(jax.jit, static_argnames=("sim", "criteria", "max_theta", "chunk"))
@@ -117,8 +120,7 @@ def _simulate(k, tau1, tau2, theta, kp, ki, kd, *, sim: SimConfig, criteria: Cri
     n, dt, r = sim.n_samples, sim.dt, sim.setpoint
     m = min(criteria.tail_samples, n)
     # A dead time the delay line cannot hold, or shorter than a chunk (see simulate).
-    lag = jnp.ceil(args[3] / dt)
-    fits = (args[3] <= max_theta) & (jnp.maximum(lag, 1) >= chunk)
+    fits = _delay_fits(args[3], sim, max_theta, chunk, jnp)
     settled = (acc.last_outside[0] < n - 1) & fits
     reached = acc.t63_index[0] >= 0
     out = LaneMetrics(
@@ -135,8 +137,6 @@ def _simulate(k, tau1, tau2, theta, kp, ki, kd, *, sim: SimConfig, criteria: Cri
         y_max=acc.y_max[0],
         y_final=final.y[0],
     )
-    poison = lambda v: (jnp.where(fits, v, jnp.nan) if jnp.issubdtype(v.dtype, jnp.floating)
-                        else v)
-    return out._replace(**{name: poison(getattr(out, name)) for name in
+    return out._replace(**{name: jnp.where(fits, getattr(out, name), jnp.nan) for name in
                            ("iae", "overshoot_pct", "sse_pct", "settling_time", "t63",
                             "control_rms", "y_max", "y_final")})

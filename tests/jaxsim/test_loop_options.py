@@ -117,7 +117,7 @@ def test_load_disturbance_matches_the_reference(time):
     tr = _assert_matches_reference(cols, _config(load=load), ref)
     # Before the disturbance the response is the paper's loop, sample for sample.
     paper = _trajectories(cols, _config())
-    first = SIM.first_sample_at(time) + 1  # the first sample the load reaches
+    first = int(kernel.first_sample_index(time, SIM.dt)) + 1  # the first sample it reaches
     np.testing.assert_array_equal(tr.y[:, :first], paper.y[:, :first])
     assert np.all(np.abs(tr.y[tr.finite, first + 5] - paper.y[tr.finite, first + 5]) > 0)
 
