@@ -19,8 +19,11 @@ input columns (header row required; order free; extra columns are ignored):
   t             FOPDT time constant T in s (> 0; ignored on SOPDT rows)
   tau1, tau2    SOPDT time constants in s (> 0; ignored on FOPDT rows)
   theta         dead time in s (>= 0)
-  kp, ki, kd    ideal parallel PID gains: u = Kp e + Ki \u222be dt + Kd de/dt
-  prev_iae      optional: IAE of the controller being replaced (for r_iae)
+  kp, ki, kd    ideal parallel PID gains: u = Kp e + Ki \u222be dt + Kd de/dt (the
+                candidate, or the current controller on a row with a completion)
+  prev_iae      optional: IAE of the controller being replaced (for r_iae); empty on a
+                row with a completion: the IAE of that row's kp/ki/kd (the current
+                controller) is simulated; empty on a row without one: r_iae = 0
   completion    optional: raw model reply; when non-empty it is parsed (P:..; I:..; D:..
                 and the other S5.3 forms) and scored instead of kp/ki/kd
   truncated     optional: true/false, the reply hit the generation limit (r_fmt = 0)

@@ -35,7 +35,7 @@ from .config import Criteria, SimConfig
 from .plants import (Gains, PlantBatch, RowError, _parse_numbers, column_values, gains_from_columns,
                      plants_from_columns)
 
-REWARD_VERSION = "pidtune-reward-v1"
+REWARD_VERSION = "pidtune-reward-v2"
 
 INPUT_COLUMNS = ("system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd")
 OPTIONAL_INPUT_COLUMNS = ("prev_iae", "completion", "truncated")
@@ -404,6 +404,11 @@ def _empty_metrics(n: int) -> _metrics.ResponseMetrics:
         y_min=nan.copy(), y_final=nan.copy())
 
 
+def _rows_of(tup, rows):
+    """The rows ``rows`` of every field of a tuple of arrays (PlantBatch, Gains, ...)."""
+    return type(tup)(*(np.asarray(a)[rows] for a in tup))
+
+
 def _scatter(dst: _metrics.ResponseMetrics, idx, src: _metrics.ResponseMetrics):
     for name in dst._fields:
         getattr(dst, name)[idx] = getattr(src, name)
@@ -441,6 +446,32 @@ def simulate_metrics(plants: PlantBatch, gains: Gains, config: EvalConfig = Eval
                                   config.criteria)
         _scatter(out, idx, m)
     return out
+
+
+def controller_iae(plants: PlantBatch, gains: Gains, config: EvalConfig = EvalConfig(),
+                   *, lane_ids=None) -> np.ndarray:
+    """IAE of each row's controller under ``config`` (NumPy in, NumPy out).
+
+    The reference of R_iae (S28), which "compares the new response with the current
+    controller": a candidate replacing these gains is scored against this IAE. Rows
+    with the same process and gains (a GRPO group's shared controller) are simulated
+    once; ``lane_ids``: see :func:`simulate_metrics` (with measurement noise, rows
+    of other streams are simulated apart).
+    """
+    plants = PlantBatch(*(np.asarray(a, np.float64) for a in plants))
+    gains = Gains(*(np.asarray(a, np.float64) for a in gains))
+    n = plants.k.shape[0]
+    if n == 0:
+        return np.zeros(0)
+    streams = _stream_ids(lane_ids, n)
+    key = np.stack([*plants, *gains], axis=1)
+    if config.sim.noise is not None:
+        key = np.concatenate([key, streams[:, None].astype(np.float64)], axis=1)
+    _, first, back = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    # IAE needs no peak features (it does need the config's sampling interval).
+    m = simulate_metrics(_rows_of(plants, first), _rows_of(gains, first),
+                         dataclasses.replace(config, features=False), lane_ids=streams[first])
+    return np.asarray(m.iae)[back.reshape(-1)]
 
 
 def simulate_trajectories_arrays(plants: PlantBatch, gains: Gains, config: EvalConfig = EvalConfig(),
@@ -561,8 +592,12 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
       system: "fopdt" / "sopdt" per row. k: process gain. t: FOPDT time constant [s]
         (unused on SOPDT rows). tau1, tau2: SOPDT time constants [s] (unused on FOPDT
         rows). theta: dead time [s]. kp, ki [1/s], kd [s]: candidate gains (ideal
-        parallel PID, S7), unused on rows with a completion.
-      prev_iae: IAE of the controller being replaced (S28); NaN/None gives R_iae = 0.
+        parallel PID, S7); on rows with a completion, the current controller's
+        gains (the reference of R_iae when prev_iae is not given).
+      prev_iae: IAE of the controller being replaced (S28). NaN/None on a row with a
+        completion: the IAE of its kp/ki/kd (the current controller) is simulated
+        (:func:`controller_iae`), or R_iae = 0 when they are not all finite. NaN/None
+        on a row without a completion: R_iae = 0 (the candidate is the controller).
       completion: raw model text per row (None for rows scored from kp/ki/kd); it is
         parsed with :func:`jaxsim.parse_completion` and the parsed gains are scored.
       trajectories: also return "time" [N] and "y", "u", "e" [rows, N].
@@ -600,7 +635,7 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
             trunc[i] = _as_bool(v)
         except ValueError as exc:
             row_errors.append(RowError(i, "truncated", str(exc)))
-    # An IAE is finite; NaN (or nothing) means "no previous controller".
+    # An IAE is finite; NaN (or nothing) means "not given" (see the docstring).
     for i in np.flatnonzero(np.isinf(prev)):
         row_errors.append(RowError(int(i), "prev_iae",
                                    f"must be finite (leave it empty when unknown), got {prev[i]!r}"))
@@ -629,16 +664,24 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
     # Non-text completions (None/NaN) fall back to the numeric gains.
 
     good = ~bad
+    # R_iae compares the candidate with the current controller (S28). A row with a
+    # completion holds that controller in kp/ki/kd: without a prev_iae, its IAE is
+    # simulated here. (A row without one is its own current controller: R_iae = 0.)
+    current = np.all(np.isfinite(np.stack(gains)), axis=0)
+    need_prev = np.flatnonzero(good & has_text & np.isnan(prev) & current)
+    if len(need_prev):
+        prev = prev.copy()
+        prev[need_prev] = controller_iae(_rows_of(plants, need_prev), _rows_of(gains, need_prev),
+                                         config, lane_ids=streams[need_prev])
     sim_rows = np.flatnonzero(good & parsed)
     m = _empty_metrics(n)
-    sub = lambda tup, rows: type(tup)(*(np.asarray(a)[rows] for a in tup))
     routh = np.zeros(n, bool)
     marg = _stability.Margins(*(np.full(n, np.nan) for _ in range(5)), np.zeros(n, bool))
     if len(sim_rows):
         # Stability first, asynchronously: the simulation blocks queue behind it and
         # the host prepares them meanwhile.
-        stab = _launch_stability(sub(plants, sim_rows), sub(cand, sim_rows), config)
-        _scatter(m, sim_rows, simulate_metrics(sub(plants, sim_rows), sub(cand, sim_rows),
+        stab = _launch_stability(_rows_of(plants, sim_rows), _rows_of(cand, sim_rows), config)
+        _scatter(m, sim_rows, simulate_metrics(_rows_of(plants, sim_rows), _rows_of(cand, sim_rows),
                                                config, on_block=progress,
                                                lane_ids=streams[sim_rows]))
         r_sub, m_sub = _collect_stability(stab, len(sim_rows))
@@ -711,8 +754,9 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
         for name in ("y", "u", "e"):
             out[name] = np.full((n, m_samples), np.nan)
         if len(sim_rows):
-            _, y, u, e, _ = simulate_trajectories_arrays(sub(plants, sim_rows), sub(cand, sim_rows),
-                                                         config, lane_ids=streams[sim_rows])
+            _, y, u, e, _ = simulate_trajectories_arrays(
+                _rows_of(plants, sim_rows), _rows_of(cand, sim_rows), config,
+                lane_ids=streams[sim_rows])
             out["y"][sim_rows], out["u"][sim_rows], out["e"][sim_rows] = y, u, e
     return out
 

@@ -80,6 +80,19 @@ point, pairwise (tree) sums over the chunk (other rounding), validity judged onc
 chunk after the loop (slower: the freeze is a chain over the chunk's steps), the
 unrolled chunk with XLA:CPU's multi-output fusion (that option makes the looped
 kernel about 3x slower), and the loop state as one stacked array (3-5x slower).
+Nor (128 lanes, one core): the freeze applied per chunk without a chain (the loop
+then runs five fused loops per step, plant and PID only; the first failing step
+found by one reduction, the frozen sample by one gather: 0.90-0.95x), the plant in
+closed form over the chunk (its output a sum of impulse-response terms of the
+delayed inputs, since a chunk's inputs do not depend on its outputs: 0.55x), a
+plant-only loop with the PID evaluated over the chunk afterwards (0.66-0.68x), the
+S1 sums taken every 2-8 chunks instead of every chunk (0.57-0.93x), a partly
+unrolled step loop (2 or 4 steps per iteration: 0.92-0.97x) and float masks
+instead of booleans (no faster, or 0.77x). The machine code (XLA's object file,
+disassembled) shows why: the step loop is fully vectorised, 51 instructions per step
+and 8-lane vector, of which 24 load or store the loop state between the fused loops,
+12 are arithmetic and 6 turn stored booleans into mask registers; fewer fused loops
+move the same loads and stores into the chunk-level code.
 """
 
 from __future__ import annotations

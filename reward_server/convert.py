@@ -22,7 +22,7 @@ import numpy as np
 from reward_server import wire
 from reward_server.proto import reward_pb2 as pb
 
-REWARD_VERSION = "pidtune-reward-v1"
+REWARD_VERSION = "pidtune-reward-v2"
 """Version of the reward definition (S5) this package was built against."""
 
 INPUT_COLUMNS = ("system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd")
@@ -439,9 +439,12 @@ def columns_from_score_request(
 ) -> dict[str, Any]:
     """Decode and validate a ScoreRequest into ``jaxsim.evaluate`` keyword columns.
 
-    Returns a dict with the nine input columns, ``prev_iae`` (NaN where absent),
-    ``completion`` (object array, None for gains candidates), ``truncated`` (bool) and
-    ``group_id`` (list of str, not a jaxsim input).
+    Returns a dict with the nine input columns (kp/ki/kd: the candidate's gains, or
+    the current controller's on completion items, as ``jaxsim.evaluate`` takes them),
+    ``prev_iae`` (NaN where absent), ``completion`` (object array, None for gains
+    candidates), ``truncated`` (bool), ``current_kp``/``current_ki``/``current_kd``
+    (the current controller) and ``group_id`` (list of str); the last four are not
+    jaxsim inputs.
 
     Raises:
       RequestError: the request is malformed (see the module docstring).
@@ -507,6 +510,9 @@ def columns_from_score_request(
             field="prev_iae",
         )
     cols.update(kp=kp, ki=ki, kd=kd, prev_iae=prev_iae, completion=completion)
+    # The current controller apart from a gains candidate: the server simulates it
+    # for R_iae when prev_iae is unset (see service.evaluate_columns).
+    cols.update(current_kp=cur["kp"], current_ki=cur["ki"], current_kd=cur["kd"])
     cols["truncated"] = truncated
     cols["group_id"] = group_id
     return cols

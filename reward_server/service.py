@@ -19,6 +19,7 @@ import numpy as np
 
 import jaxsim
 from jaxsim.config import Criteria, SimConfig
+from jaxsim.plants import plants_from_columns
 from reward_server import convert
 from reward_server.batching import JobDropped, MicroBatcher
 from reward_server.config import ServerConfig
@@ -76,9 +77,17 @@ def settings_messages(
 def evaluate_columns(
     columns: dict[str, Any], config: jaxsim.EvalConfig
 ) -> dict[str, Any]:
-    """One ``jaxsim.evaluate`` call on decoded columns."""
+    """One ``jaxsim.evaluate`` call on decoded columns.
+
+    R_iae compares a candidate with the current controller (S28). ``jaxsim.evaluate``
+    simulates the current controller itself on completion rows without a prev_iae;
+    a gains candidate that differs from its item's current controller gets that
+    controller's IAE here (``jaxsim.controller_iae``), so both kinds of candidate
+    are scored against the same reference.
+    """
     completion = columns["completion"]
     has_completion = any(c is not None for c in completion)
+    prev_iae = _current_controller_iae(columns, config)
     return jaxsim.evaluate(
         columns["system"],
         columns["k"],
@@ -89,12 +98,34 @@ def evaluate_columns(
         columns["kp"],
         columns["ki"],
         columns["kd"],
-        prev_iae=columns["prev_iae"],
+        prev_iae=prev_iae,
         completion=completion if has_completion else None,
         truncated=columns["truncated"] if has_completion else None,
         config=config,
         scored_gains=True,  # the replies carry them; parsing once is enough
     )
+
+
+def _current_controller_iae(columns: dict[str, Any], config: jaxsim.EvalConfig) -> np.ndarray:
+    """``prev_iae``, with the current controller's simulated IAE on the gains-candidate
+    rows that lack one and whose candidate is not that controller."""
+    prev = np.asarray(columns["prev_iae"], np.float64)
+    cand = np.stack([np.asarray(columns[c], np.float64) for c in ("kp", "ki", "kd")])
+    cur = np.stack([np.asarray(columns[f"current_{c}"], np.float64) for c in ("kp", "ki", "kd")])
+    gains_rows = np.array([c is None for c in columns["completion"]], bool)
+    # Bitwise equality: a candidate equal to its controller has R_iae = 0 exactly.
+    differs = np.any(cand.view(np.int64) != cur.view(np.int64), axis=0)
+    rows = np.flatnonzero(gains_rows & np.isnan(prev) & differs & np.all(np.isfinite(cur), axis=0))
+    if not len(rows):
+        return prev
+    plants, _, errors = plants_from_columns(*(np.asarray(columns[c])[rows] for c in (
+        "system", "k", "t", "tau1", "tau2", "theta")))
+    if errors:  # convert validated every process; this would be a bug
+        raise ValueError(f"current controller rows: {errors[0]}")
+    prev = prev.copy()
+    prev[rows] = jaxsim.controller_iae(plants, jaxsim.Gains(*cur[:, rows]), config,
+                                       lane_ids=rows)
+    return prev
 
 
 #: The batch output's column of encoded ScoreResult rows (see :func:`evaluate_and_encode`).
@@ -249,6 +280,9 @@ class RewardServicer(pb_grpc.RewardServiceServicer):
                 self._check_trajectory_size(n, decimate, context)
             cols.update(
                 prev_iae=np.full(n, np.nan),
+                current_kp=cols["kp"],  # a Simulate row is its own controller
+                current_ki=cols["ki"],
+                current_kd=cols["kd"],
                 completion=np.full(n, None, dtype=object),
                 truncated=np.zeros(n, dtype=bool),
                 group_id=np.full(n, None, dtype=object),  # not a Score row

@@ -9,7 +9,8 @@ Each call sends the rank's whole slice as one request. TRL gathers rewards acros
 ranks only after the call, so a slice may hold partial GRPO groups; nothing here
 assumes complete groups. The plant and the current controller arrive as dataset
 columns by keyword (``system, k, t, tau1, tau2, theta, kp, ki, kd`` and optionally
-``prev_iae``). A transport failure after gRPC's retries raises
+``prev_iae``, the current controller's IAE; without it the server simulates the
+current controller for R_iae). A transport failure after gRPC's retries raises
 :class:`RewardServerError`; a reward is never silently 0 or None.
 
 Never imports JAX.

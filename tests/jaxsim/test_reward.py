@@ -4,6 +4,7 @@ Each expected value is computed in the test from the paper's formula, with the
 arithmetic written out; the code under test is never its own oracle.
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -538,3 +539,87 @@ def test_an_empty_gain_cell_is_missing_input_but_a_nan_gain_is_a_candidate():
     # NaN is a number: an invalid candidate, scored -1 by the sign rule.
     nan = jaxsim.evaluate(**dict(ROW, ki=[math.nan]), config=SHORT_CONFIG)
     assert nan["reward"][0] == -1.0 and nan["failure_reason"][0] == "invalid_sign"
+
+
+# ------------------------------------------- R_iae against the current controller (S28)
+
+
+def _reference_iae(cols: dict) -> np.ndarray:
+    """IAE of each row's kp/ki/kd from the NumPy loop of tests/helpers (S2, S1)."""
+    from tests.helpers import reference_columns
+
+    ref = reference_columns(cols, sim_time=200.0, n_samples=2001)
+    return np.sum(np.abs(ref["e"]), axis=1) * ref["dt"]
+
+
+def test_a_completion_without_prev_iae_is_scored_against_its_current_controller():
+    from tests.helpers import random_lanes
+
+    cols = random_lanes(7, 6, theta_max=20.0)
+    # Rows 0-2 and 3-5 are two groups of three replies to one prompt each: one process
+    # and one current controller per group, as GRPO sends them.
+    for name in ("system", "k", "t", "tau1", "tau2", "theta", "kp", "ki", "kd"):
+        cols[name] = np.repeat(np.asarray(cols[name])[[0, 3]], 3)
+    # Full-precision numbers, so that the scale-1 replies are the current gains exactly.
+    replies = [f"P:{kp * s!r}; I:{ki * s!r}; D:{kd!r}" for kp, ki, kd, s in
+               zip(cols["kp"], cols["ki"], cols["kd"], (0.6, 1.0, 1.4) * 2)]
+    out = jaxsim.evaluate(**cols, completion=replies, config=SHORT_CONFIG)
+    prev = _reference_iae(cols)
+    new = out["iae"]
+    rho = (prev - new) / np.maximum(np.abs(prev), 1e-8)
+    np.testing.assert_allclose(out["r_iae"], np.tanh(2 * rho), rtol=0, atol=1e-9)
+    assert np.all(np.abs(out["r_iae"][[0, 2, 3, 5]]) > 1e-3)  # the comparison is not void
+    # The reply equal to the current gains (scale 1.0) ties with it.
+    np.testing.assert_allclose(out["r_iae"][[1, 4]], 0.0, atol=1e-12)
+    # The same as passing that controller's IAE, for every output column.
+    given = jaxsim.evaluate(**cols, prev_iae=jaxsim.controller_iae(
+        *_plants_and_gains(cols), SHORT_CONFIG), completion=replies, config=SHORT_CONFIG)
+    for key in ("reward", "r_iae", "q", "r_stab", "r_perf", "r_gain", "r_fmt", "iae"):
+        np.testing.assert_array_equal(out[key], given[key], err_msg=key)
+
+
+def _plants_and_gains(cols: dict):
+    from jaxsim.plants import plants_from_columns
+
+    plants, _, errors = plants_from_columns(*(cols[c] for c in (
+        "system", "k", "t", "tau1", "tau2", "theta")))
+    assert not errors
+    return plants, jaxsim.Gains(*(np.asarray(cols[c], np.float64) for c in ("kp", "ki", "kd")))
+
+
+def test_controller_iae_simulates_each_distinct_controller_once_and_equals_the_loop():
+    from tests.helpers import random_lanes, take_lanes
+
+    cols = take_lanes(random_lanes(11, 4, theta_max=20.0), [0, 1, 0, 2, 3, 1, 0])
+    plants, gains = _plants_and_gains(cols)
+    iae = jaxsim.controller_iae(plants, gains, SHORT_CONFIG)
+    np.testing.assert_allclose(iae, _reference_iae(cols), rtol=1e-9)
+    assert iae[0] == iae[2] == iae[6] and iae[1] == iae[5]
+    one = jaxsim.controller_iae(*_plants_and_gains(take_lanes(cols, [3])), SHORT_CONFIG)
+    assert one[0] == iae[3]
+    # With measurement noise a row's stream is part of its controller's response.
+    noisy = dataclasses.replace(SHORT_CONFIG, sim=dataclasses.replace(
+        SHORT_CONFIG.sim, noise=jaxsim.MeasurementNoise(std=0.02, seed=3)))
+    same = take_lanes(cols, [0, 0])
+    streams = jaxsim.controller_iae(*_plants_and_gains(same), noisy, lane_ids=np.array([5, 9]))
+    assert streams[0] != streams[1]
+    again = jaxsim.controller_iae(*_plants_and_gains(same), noisy, lane_ids=np.array([9, 9]))
+    assert again[0] == again[1] == streams[1]
+
+
+def test_without_prev_iae_r_iae_is_zero_only_when_there_is_no_other_controller():
+    reply = ["P:2.0; I:0.15; D:0.5"]
+    # No completion: the candidate is the current controller.
+    assert jaxsim.evaluate(**ROW, config=SHORT_CONFIG)["r_iae"][0] == 0.0
+    # A completion with unknown (empty) current gains: nothing to compare with.
+    unknown = dict(ROW, kp=[""], ki=[""], kd=[""])
+    assert jaxsim.evaluate(**unknown, completion=reply, config=SHORT_CONFIG)["r_iae"][0] == 0.0
+    # A completion with known current gains: compared with them.
+    scored = jaxsim.evaluate(**ROW, completion=reply, config=SHORT_CONFIG)
+    prev = _reference_iae(ROW)[0]
+    rho = (prev - scored["iae"][0]) / prev
+    assert abs(scored["r_iae"][0] - math.tanh(2 * rho)) < 1e-9 and abs(rho) > 1e-3
+    # A given prev_iae wins over the simulated one.
+    given = jaxsim.evaluate(**ROW, prev_iae=[2 * prev], completion=reply, config=SHORT_CONFIG)
+    rho = (2 * prev - scored["iae"][0]) / (2 * prev)
+    assert abs(given["r_iae"][0] - math.tanh(2 * rho)) < 1e-12

@@ -156,11 +156,11 @@ def test_channel_target_forms():
 def test_reward_version_mismatch_is_refused(scripted):
     address = scripted(ScriptedServicer(version="pidtune-reward-v0"))
     with RewardClient(
-        address, timeout=10, expected_reward_version="pidtune-reward-v1"
+        address, timeout=10, expected_reward_version="pidtune-reward-v2"
     ) as c:
         with pytest.raises(
             RewardVersionError,
-            match="computes reward 'pidtune-reward-v0'.*expects 'pidtune-reward-v1'",
+            match="computes reward 'pidtune-reward-v0'.*expects 'pidtune-reward-v2'",
         ):
             c.score_request(_one_item_request())
     with RewardClient(

@@ -82,6 +82,47 @@ def test_gains_only_calls_equal_jaxsim_without_optional_columns(
     assert_same_output(wire, local, "gains only")
 
 
+def test_r_iae_of_a_gains_candidate_compares_it_with_the_items_current_controller(
+    client, eval_config
+):
+    """S28 over the wire: without prev_iae the server simulates ``current``."""
+    fopdt = pb.Process(type=pb.PROCESS_TYPE_FOPDT, k=1.0, t=10.0, theta=2.0)
+    sopdt = pb.Process(type=pb.PROCESS_TYPE_SOPDT, k=0.7, tau1=20.0, tau2=5.0, theta=10.0)
+    cur_f, cur_s = (0.8, 0.08, 0.5), (0.9, 0.03, 2.0)
+    cases = [  # process, current, candidate, prev_iae
+        (fopdt, cur_f, (1.2, 0.1, 0.5), None),
+        (fopdt, cur_f, (0.5, 0.05, 0.0), None),
+        (sopdt, cur_s, (1.5, 0.05, 3.0), None),
+        (fopdt, cur_f, cur_f, None),  # the candidate is the controller
+        (fopdt, cur_f, (1.2, 0.1, 0.5), 30.0),  # a given prev_iae wins
+    ]
+    items = []
+    for process, cur, cand, prev in cases:
+        item = pb.ScoreItem(process=process, current=pb.Gains(kp=cur[0], ki=cur[1], kd=cur[2]),
+                            gains=pb.Gains(kp=cand[0], ki=cand[1], kd=cand[2]))
+        if prev is not None:
+            item.prev_iae = prev
+        items.append(item)
+    resp = client.score_request(pb.ScoreRequest(items=items))
+
+    def row(process, gains):
+        cols = dict(system=["fopdt" if process.type == pb.PROCESS_TYPE_FOPDT else "sopdt"],
+                    k=[process.k], t=[process.t or math.nan], tau1=[process.tau1 or math.nan],
+                    tau2=[process.tau2 or math.nan], theta=[process.theta])
+        return cols, dict(kp=[gains[0]], ki=[gains[1]], kd=[gains[2]])
+
+    for i, (process, cur, cand, prev) in enumerate(cases):
+        plant, cand_g = row(process, cand)
+        if prev is None:
+            prev = jaxsim.evaluate(**plant, **row(process, cur)[1], config=eval_config)["iae"][0]
+        local = jaxsim.evaluate(**plant, **cand_g, prev_iae=[prev], config=eval_config)
+        r = resp.results[i]
+        assert abs(r.components.r_iae - local["r_iae"][0]) <= 1e-12, i
+        assert abs(r.reward - local["reward"][0]) <= 1e-12, i
+    assert resp.results[3].components.r_iae == 0.0
+    assert all(abs(resp.results[i].components.r_iae) > 1e-3 for i in (0, 1, 2, 4))
+
+
 def test_response_carries_statuses_parsed_gains_version_and_settings(client, pool):
     cols, local = pool
     req = convert.score_request_from_columns(
