@@ -304,8 +304,7 @@ def _padded_index(idx: np.ndarray, size: int) -> np.ndarray:
 
 
 def _padded(arrays, idx: np.ndarray, size: int):
-    take = _padded_index(idx, size)
-    return type(arrays)(*(np.asarray(a)[take] for a in arrays))
+    return _rows_of(arrays, _padded_index(idx, size))
 
 
 def _stream_ids(lane_ids, n: int) -> np.ndarray:
@@ -585,7 +584,7 @@ def _empty_cells(name: str, values, n: int) -> np.ndarray:
 def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, completion=None,
              trajectories: bool = False, *, truncated=None, config: EvalConfig = EvalConfig(),
              errors: str = "raise", progress=None,
-             scored_gains: bool = False, noise_stream=None) -> dict[str, np.ndarray]:
+             scored_gains: bool = False, noise_stream=None, current=None) -> dict[str, np.ndarray]:
     """Simulate, check and score PID candidates given as columns; returns columns.
 
     Args:
@@ -594,10 +593,10 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
         rows). theta: dead time [s]. kp, ki [1/s], kd [s]: candidate gains (ideal
         parallel PID, S7); on rows with a completion, the current controller's
         gains (the reference of R_iae when prev_iae is not given).
-      prev_iae: IAE of the controller being replaced (S28). NaN/None on a row with a
-        completion: the IAE of its kp/ki/kd (the current controller) is simulated
-        (:func:`controller_iae`), or R_iae = 0 when they are not all finite. NaN/None
-        on a row without a completion: R_iae = 0 (the candidate is the controller).
+      prev_iae: IAE of the controller being replaced (S28). NaN/None: the IAE of the
+        row's current controller (``current``) is simulated (:func:`controller_iae`),
+        or R_iae = 0 when that controller is the candidate itself or its gains are not
+        all finite.
       completion: raw model text per row (None for rows scored from kp/ki/kd); it is
         parsed with :func:`jaxsim.parse_completion` and the parsed gains are scored.
       trajectories: also return "time" [N] and "y", "u", "e" [rows, N].
@@ -610,6 +609,9 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
       scored_gains: also return "scored_kp", "scored_ki", "scored_kd", the gains each
         row was simulated with (parsed from its completion, or its own kp/ki/kd; NaN
         where a completion did not parse), so a caller need not parse again.
+      current: (kp, ki, kd) columns of the controller each row's candidate replaces,
+        the reference of R_iae where prev_iae is not given. Default: kp/ki/kd on rows
+        with a completion; on rows without one the candidate itself (R_iae = 0).
       noise_stream: with ``config.sim.noise``, the noise stream of each row
         (integers in [0, 2**32); default: the row's index), e.g. the row numbers of
         a file scored in parts.
@@ -626,6 +628,9 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
     streams = _stream_ids(noise_stream, n)
     plants, sopdt, row_errors = plants_from_columns(system_col, k, t, tau1, tau2, theta)
     gains = gains_from_columns(kp, ki, kd, n, row_errors)
+    cur = None if current is None else Gains(*(
+        _numbers(f"current_{name}", col, n, row_errors)
+        for name, col in zip(("kp", "ki", "kd"), current)))
     prev = _numbers("prev_iae", prev_iae, n, row_errors)
     texts = _column(completion, n, "completion", None)
     trunc_raw = _column(truncated, n, "truncated", False)
@@ -664,14 +669,20 @@ def evaluate(system, k, t, tau1, tau2, theta, kp, ki, kd, prev_iae=None, complet
     # Non-text completions (None/NaN) fall back to the numeric gains.
 
     good = ~bad
-    # R_iae compares the candidate with the current controller (S28). A row with a
-    # completion holds that controller in kp/ki/kd: without a prev_iae, its IAE is
-    # simulated here. (A row without one is its own current controller: R_iae = 0.)
-    current = np.all(np.isfinite(np.stack(gains)), axis=0)
-    need_prev = np.flatnonzero(good & has_text & np.isnan(prev) & current)
+    # R_iae compares the candidate with the current controller (S28): without a
+    # prev_iae, that controller's IAE is simulated here, unless it is the candidate
+    # itself (bitwise; then R_iae = 0 exactly). By default a row with a completion
+    # holds it in kp/ki/kd, and a row without one is its own current controller.
+    if cur is None:
+        cur, replaced = gains, has_text
+    else:
+        replaced = has_text | np.any(np.stack(cand).view(np.int64)
+                                     != np.stack(cur).view(np.int64), axis=0)
+    known = np.all(np.isfinite(np.stack(cur)), axis=0)
+    need_prev = np.flatnonzero(good & replaced & np.isnan(prev) & known)
     if len(need_prev):
         prev = prev.copy()
-        prev[need_prev] = controller_iae(_rows_of(plants, need_prev), _rows_of(gains, need_prev),
+        prev[need_prev] = controller_iae(_rows_of(plants, need_prev), _rows_of(cur, need_prev),
                                          config, lane_ids=streams[need_prev])
     sim_rows = np.flatnonzero(good & parsed)
     m = _empty_metrics(n)

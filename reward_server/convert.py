@@ -511,7 +511,7 @@ def columns_from_score_request(
         )
     cols.update(kp=kp, ki=ki, kd=kd, prev_iae=prev_iae, completion=completion)
     # The current controller apart from a gains candidate: the server simulates it
-    # for R_iae when prev_iae is unset (see service.evaluate_columns).
+    # for R_iae when prev_iae is unset (jaxsim.evaluate(current=...)).
     cols.update(current_kp=cur["kp"], current_ki=cur["ki"], current_kd=cur["kd"])
     cols["truncated"] = truncated
     cols["group_id"] = group_id

@@ -19,7 +19,6 @@ import numpy as np
 
 import jaxsim
 from jaxsim.config import Criteria, SimConfig
-from jaxsim.plants import plants_from_columns
 from reward_server import convert
 from reward_server.batching import JobDropped, MicroBatcher
 from reward_server.config import ServerConfig
@@ -79,15 +78,11 @@ def evaluate_columns(
 ) -> dict[str, Any]:
     """One ``jaxsim.evaluate`` call on decoded columns.
 
-    R_iae compares a candidate with the current controller (S28). ``jaxsim.evaluate``
-    simulates the current controller itself on completion rows without a prev_iae;
-    a gains candidate that differs from its item's current controller gets that
-    controller's IAE here (``jaxsim.controller_iae``), so both kinds of candidate
-    are scored against the same reference.
+    Each item's ``current`` gains go along, so that jaxsim scores R_iae of either kind
+    of candidate against that controller when prev_iae is unset (S28).
     """
     completion = columns["completion"]
     has_completion = any(c is not None for c in completion)
-    prev_iae = _current_controller_iae(columns, config)
     return jaxsim.evaluate(
         columns["system"],
         columns["k"],
@@ -98,34 +93,13 @@ def evaluate_columns(
         columns["kp"],
         columns["ki"],
         columns["kd"],
-        prev_iae=prev_iae,
+        prev_iae=columns["prev_iae"],
         completion=completion if has_completion else None,
         truncated=columns["truncated"] if has_completion else None,
         config=config,
         scored_gains=True,  # the replies carry them; parsing once is enough
+        current=(columns["current_kp"], columns["current_ki"], columns["current_kd"]),
     )
-
-
-def _current_controller_iae(columns: dict[str, Any], config: jaxsim.EvalConfig) -> np.ndarray:
-    """``prev_iae``, with the current controller's simulated IAE on the gains-candidate
-    rows that lack one and whose candidate is not that controller."""
-    prev = np.asarray(columns["prev_iae"], np.float64)
-    cand = np.stack([np.asarray(columns[c], np.float64) for c in ("kp", "ki", "kd")])
-    cur = np.stack([np.asarray(columns[f"current_{c}"], np.float64) for c in ("kp", "ki", "kd")])
-    gains_rows = np.array([c is None for c in columns["completion"]], bool)
-    # Bitwise equality: a candidate equal to its controller has R_iae = 0 exactly.
-    differs = np.any(cand.view(np.int64) != cur.view(np.int64), axis=0)
-    rows = np.flatnonzero(gains_rows & np.isnan(prev) & differs & np.all(np.isfinite(cur), axis=0))
-    if not len(rows):
-        return prev
-    plants, _, errors = plants_from_columns(*(np.asarray(columns[c])[rows] for c in (
-        "system", "k", "t", "tau1", "tau2", "theta")))
-    if errors:  # convert validated every process; this would be a bug
-        raise ValueError(f"current controller rows: {errors[0]}")
-    prev = prev.copy()
-    prev[rows] = jaxsim.controller_iae(plants, jaxsim.Gains(*cur[:, rows]), config,
-                                       lane_ids=rows)
-    return prev
 
 
 #: The batch output's column of encoded ScoreResult rows (see :func:`evaluate_and_encode`).

@@ -623,3 +623,18 @@ def test_without_prev_iae_r_iae_is_zero_only_when_there_is_no_other_controller()
     given = jaxsim.evaluate(**ROW, prev_iae=[2 * prev], completion=reply, config=SHORT_CONFIG)
     rho = (2 * prev - scored["iae"][0]) / (2 * prev)
     assert abs(given["r_iae"][0] - math.tanh(2 * rho)) < 1e-12
+
+
+def test_current_gains_apart_from_the_candidate_are_the_r_iae_reference():
+    cur = ([2.0], [0.15], [0.5])
+    out = jaxsim.evaluate(**ROW, current=cur, config=SHORT_CONFIG)
+    plants, _ = _plants_and_gains(ROW)
+    prev = jaxsim.controller_iae(plants, jaxsim.Gains(*map(np.asarray, cur)), SHORT_CONFIG)
+    given = jaxsim.evaluate(**ROW, prev_iae=prev, config=SHORT_CONFIG)
+    assert out["r_iae"][0] == given["r_iae"][0] and abs(out["r_iae"][0]) > 1e-3
+    assert out["reward"][0] == given["reward"][0]
+    # The candidate's own gains as the current controller: a tie.
+    same = jaxsim.evaluate(**ROW, current=(ROW["kp"], ROW["ki"], ROW["kd"]), config=SHORT_CONFIG)
+    assert same["r_iae"][0] == 0.0
+    with pytest.raises(ValueError, match=r"row 0: column 'current_ki'"):
+        jaxsim.evaluate(**ROW, current=([2.0], ["x"], [0.5]), config=SHORT_CONFIG)
