@@ -93,6 +93,17 @@ disassembled) shows why: the step loop is fully vectorised, 51 instructions per 
 and 8-lane vector, of which 24 load or store the loop state between the fused loops,
 12 are arithmetic and 6 turn stored booleans into mask registers; fewer fused loops
 move the same loads and stores into the chunk-level code.
+
+The S1 sums other than Σ|e| cost 23-31 % of the kernel (dropping each in turn: the
+crossing count 2-16 %, the extremes 4-10 %, t63 4-5 %, the last excursion 0-6 %). The
+crossing count and the sign it compares with are one chain over the chunk's samples;
+carried as one packed integer (``Accumulators.crossing_state``) the chain is
+evaluated once instead of once per output (1.04-1.08x). Neither faster: no validity
+flag in the loop state (a failed step poisons x1 with NaN, so every later step fails
+its check too: 0.81-0.82x), the crossings from running maxima of the last +/- sample
+index instead of a chain (0.79-0.80x), the extremes and sums as row-by-row chains
+(1.00x), and XLA's fast min/max (1.02-1.06x against 1.01-1.05x between two
+compilations of the same kernel).
 """
 
 from __future__ import annotations
@@ -175,9 +186,17 @@ class Accumulators(NamedTuple):
     tail: jax.Array  # [lanes], Σ y over the last min(tail_samples, N) samples
     u_sq: jax.Array  # [lanes], Σ u²
     last_outside: jax.Array  # [lanes], int32 index of the last sample outside the band (-1: none)
-    crossings: jax.Array  # [lanes], int32 significant setpoint crossings (S2 of S1)
-    last_sign: jax.Array  # [lanes], sign of the last significant deviation (0: none yet)
+    # [lanes], int32 4 * (significant setpoint crossings, S2 of S1) + (s + 1), s the
+    # sign of the last significant deviation (0: none yet). One integer, because the
+    # count and the sign it compares with are one chain over the chunk's samples: kept
+    # apart, each became a fused loop that re-evaluated that chain (5 % slower).
+    crossing_state: jax.Array
     t63_index: jax.Array  # [lanes], int32 first k >= k_theta with y >= 0.632 r (-1: none)
+
+    @property
+    def crossings(self):
+        """[lanes], int32 significant setpoint crossings (S2 of S1)."""
+        return self.crossing_state >> 2
 
 
 class ChunkSamples(NamedTuple):
@@ -467,11 +486,11 @@ def _accumulate(a: Accumulators, smp: ChunkSamples, n, c: LaneCoeffs, cfg: Kerne
     dev = y - r
     outside = jnp.abs(dev) > crit.band * sim.setpoint_scale
     sign = jnp.where(outside, jnp.where(dev > 0, 1, -1), 0).astype(jnp.int32)
-    seen = a.last_sign.astype(jnp.int32)
-    crossings = a.crossings
+    state = a.crossing_state
     for j in range(y.shape[0]):
-        crossings = crossings + ((sign[j] != 0) & (seen != 0) & (sign[j] != seen)).astype(jnp.int32)
-        seen = jnp.where(sign[j] != 0, sign[j], seen)
+        seen = (state & 3) - 1
+        crossed = ((seen != 0) & (sign[j] != seen)).astype(jnp.int32)
+        state = jnp.where(sign[j] != 0, ((state >> 2) + crossed) * 4 + (sign[j] + 1), state)
     in_tail = n >= sim.n_samples - min(crit.tail_samples, sim.n_samples)
     reached = (n >= c.k_theta) & (y >= crit.t63_level * sim.setpoint)
     big = jnp.iinfo(jnp.int32).max
@@ -484,8 +503,7 @@ def _accumulate(a: Accumulators, smp: ChunkSamples, n, c: LaneCoeffs, cfg: Kerne
               if with_tail_sum else a.tail),
         u_sq=a.u_sq + jnp.sum(u * u, axis=0),
         last_outside=jnp.maximum(a.last_outside, jnp.max(jnp.where(outside, n, -1), axis=0)),
-        crossings=crossings,
-        last_sign=seen.astype(dtype),
+        crossing_state=state,
         t63_index=jnp.where((a.t63_index < 0) & (first_reached < big), first_reached, a.t63_index),
     )
 
@@ -510,8 +528,9 @@ def _initial(c: LaneCoeffs, cfg: KernelConfig, dtype):
         u0 = jnp.clip(u0, c.u_lo, c.u_hi)
     state = LoopState(zero, zero, zero, r, u0, jnp.ones(lanes, bool), ym0)
     acc = Accumulators(zero, jnp.full(lanes, -jnp.inf, dtype), jnp.full(lanes, jnp.inf, dtype),
-                       zero, zero, jnp.full(lanes, -1, jnp.int32), jnp.zeros(lanes, jnp.int32),
-                       zero, jnp.full(lanes, -1, jnp.int32))
+                       zero, zero, jnp.full(lanes, -1, jnp.int32),
+                       jnp.ones(lanes, jnp.int32),  # no crossing, no significant sign yet
+                       jnp.full(lanes, -1, jnp.int32))
     acc = _accumulate(acc, ChunkSamples(zero[None], r[None], u0[None]),
                       jnp.zeros((1, 1), jnp.int32), c, cfg)
     return state, acc, delay_buffer(c.w_first * u0, cfg)

@@ -69,7 +69,8 @@ def _common(sim: SimConfig, y_max, tail_mean, last_outside, n, dt, t63_index, th
 
 def finalize(acc, final, theta, sim: SimConfig, criteria: Criteria) -> ResponseMetrics:
     """Scan sums (simulate.Accumulators, LoopState) -> ResponseMetrics."""
-    a = {k: np.asarray(v) for k, v in acc._asdict().items()}
+    acc = acc._replace(**{k: np.asarray(v) for k, v in acc._asdict().items()})
+    a = acc._asdict()
     f = {k: np.asarray(v) for k, v in final._asdict().items()}
     n, dt = sim.n_samples, sim.dt
     m = min(criteria.tail_samples, n)
@@ -84,7 +85,7 @@ def finalize(acc, final, theta, sim: SimConfig, criteria: Criteria) -> ResponseM
             finite=f["alive"].astype(bool),
             iae=a["abs_e"].astype(np.float64) * dt,
             overshoot_pct=overshoot, sse_pct=sse, settling_time=settling, settled=settled,
-            crossings=a["crossings"].astype(np.int64), t63=t63,
+            crossings=acc.crossings.astype(np.int64), t63=t63,
             attenuation_ratio=nan, oscillation_period=nan.copy(),
             control_rms=np.sqrt(a["u_sq"].astype(np.float64) / n),
             y_max=y_max, y_min=a["y_min"].astype(np.float64),
