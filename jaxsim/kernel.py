@@ -98,7 +98,7 @@ The S1 sums other than Σ|e| cost 23-31 % of the kernel (dropping each in turn: 
 crossing count 2-16 %, the extremes 4-10 %, t63 4-5 %, the last excursion 0-6 %). The
 crossing count and the sign it compares with are one chain over the chunk's samples;
 carried as one packed integer (``Accumulators.crossing_state``) the chain is
-evaluated once instead of once per output (1.04-1.08x). Neither faster: no validity
+evaluated once instead of once per output (0.99-1.09x, median 1.04x). Neither faster: no validity
 flag in the loop state (a failed step poisons x1 with NaN, so every later step fails
 its check too: 0.81-0.82x), the crossings from running maxima of the last +/- sample
 index instead of a chain (0.79-0.80x), the extremes and sums as row-by-row chains
@@ -189,7 +189,7 @@ class Accumulators(NamedTuple):
     # [lanes], int32 4 * (significant setpoint crossings, S2 of S1) + (s + 1), s the
     # sign of the last significant deviation (0: none yet). One integer, because the
     # count and the sign it compares with are one chain over the chunk's samples: kept
-    # apart, each became a fused loop that re-evaluated that chain (5 % slower).
+    # apart, each became a fused loop that re-evaluated that chain (median 4 % slower).
     crossing_state: jax.Array
     t63_index: jax.Array  # [lanes], int32 first k >= k_theta with y >= 0.632 r (-1: none)
 
