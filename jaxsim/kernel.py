@@ -102,8 +102,11 @@ evaluated once instead of once per output (0.99-1.09x, median 1.04x). Neither fa
 flag in the loop state (a failed step poisons x1 with NaN, so every later step fails
 its check too: 0.81-0.82x), the crossings from running maxima of the last +/- sample
 index instead of a chain (0.79-0.80x), the extremes and sums as row-by-row chains
-(1.00x), and XLA's fast min/max (1.02-1.06x against 1.01-1.05x between two
-compilations of the same kernel).
+(1.00x), all the chunk's reductions as one variadic reduce (0.95x), and y_keep/u_keep
+read back from the chunk's sample rows instead of carried (0.98-1.00x). XLA's fast
+min/max gave 1.02-1.09x against 0.98-1.05x between two compilations of the same
+kernel, but it drops NaN propagation, so the clip of a NaN control would pass the
+validity check.
 """
 
 from __future__ import annotations
