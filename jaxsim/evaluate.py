@@ -241,10 +241,29 @@ def _compiler_options() -> dict:
     return CPU_COMPILER_OPTIONS if _on_cpu() else {}
 
 
-def _lane_sharded(fn, n_dev: int):
-    """``jax.jit`` of ``fn`` (lane-wise on pytrees of [lanes] arrays), with the lanes
-    split over the first ``n_dev`` local devices when there are several."""
+def kernel_compiler_options(sim: SimConfig) -> dict:
+    """XLA options of a simulation kernel for the loop ``sim``: CPU_COMPILER_OPTIONS plus,
+    on a CPU and without an actuator, min/max without NaN propagation.
+
+    That is exact there: the kernel's only floating-point extremes are those of the
+    recorded samples, which are finite by construction (a sample whose y or u is not
+    is replaced by the frozen one), and each such max/min then compiles to one
+    instruction instead of a compare-and-select (median 1.04x, 0.98-1.08x, in eight
+    one-off interleaved comparisons of one 128-lane block on one core). An actuator's
+    clip would turn a NaN control into a limit that passes the validity check, so
+    those loops keep IEEE min/max.
+    """
     opts = _compiler_options()
+    if opts and sim.actuator is None:
+        opts = {**opts, "xla_cpu_enable_fast_min_max": True}
+    return opts
+
+
+def _lane_sharded(fn, n_dev: int, opts: dict | None = None):
+    """``jax.jit`` of ``fn`` (lane-wise on pytrees of [lanes] arrays), with the lanes
+    split over the first ``n_dev`` local devices when there are several; ``opts``:
+    its XLA options (default: :data:`CPU_COMPILER_OPTIONS` on a CPU)."""
+    opts = _compiler_options() if opts is None else opts
     if n_dev == 1:
         return jax.jit(fn, compiler_options=opts)
     mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:n_dev]), ("lanes",))
@@ -257,7 +276,7 @@ def _lane_sharded(fn, n_dev: int):
 def _runner(cfg: _sim.KernelConfig, n_dev: int, mode: str):
     """A jitted (optionally device-sharded) kernel: mode "score", "features" or "trajectory"."""
     kernel = _sim.KERNELS[mode]
-    return _lane_sharded(lambda c: kernel(c, cfg), n_dev)
+    return _lane_sharded(lambda c: kernel(c, cfg), n_dev, kernel_compiler_options(cfg.sim))
 
 
 _COMPILED: dict = {}

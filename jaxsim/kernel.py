@@ -103,10 +103,11 @@ flag in the loop state (a failed step poisons x1 with NaN, so every later step f
 its check too: 0.81-0.82x), the crossings from running maxima of the last +/- sample
 index instead of a chain (0.79-0.80x), the extremes and sums as row-by-row chains
 (1.00x), all the chunk's reductions as one variadic reduce (0.95x), and y_keep/u_keep
-read back from the chunk's sample rows instead of carried (0.98-1.00x). XLA's fast
-min/max gave 1.02-1.09x against 0.98-1.05x between two compilations of the same
-kernel, but it drops NaN propagation, so the clip of a NaN control would pass the
-validity check.
+read back from the chunk's sample rows instead of carried (0.98-1.00x). XLA's min/max
+without NaN propagation (median 1.04x) is what ``evaluate`` compiles loops without an
+actuator with (see ``evaluate.kernel_compiler_options``): there the only extremes are
+those of finite samples, while an actuator's clip would turn a NaN control into a
+limit that passes the validity check.
 """
 
 from __future__ import annotations

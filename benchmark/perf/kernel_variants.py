@@ -147,7 +147,7 @@ def main(argv=None) -> int:
         with _substituted(K, swap):
             t0 = time.perf_counter()
             exe = jax.jit(lambda c, cfg=cfg: K.score_kernel.__wrapped__(c, cfg),
-                          compiler_options=ev.CPU_COMPILER_OPTIONS if ev._on_cpu() else {}
+                          compiler_options=ev.kernel_compiler_options(sim_v)
                           ).lower(coeffs).compile()
             compile_s = time.perf_counter() - t0
         compiled[label] = (exe, coeffs, compile_s, sim_v == sim)

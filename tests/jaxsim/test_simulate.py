@@ -525,3 +525,36 @@ def test_a_non_unit_setpoint_matches_the_reference(r):
 def test_a_setpoint_the_metrics_are_not_defined_for_is_refused(r):
     with pytest.raises(ValueError, match="SimConfig.setpoint must be finite and > 0"):
         jaxsim.SimConfig(setpoint=r)
+
+
+@pytest.fixture
+def fresh_kernels():
+    """Kernels compiled anew inside the test and again after it (the compile caches
+    are keyed by kernel settings, not by XLA options)."""
+    def clear():
+        _evaluate._runner.cache_clear()
+        _evaluate._COMPILED.clear()
+    clear()
+    yield
+    clear()
+
+
+def test_fast_min_max_leaves_every_metric_unchanged(monkeypatch, fresh_kernels):
+    """The simulation kernels of actuator-free loops compile with min/max that do not
+    propagate NaN; on lanes that go NaN, infinite or beyond the bound every metric
+    (scoring and feature paths) is bit for bit what IEEE min/max give."""
+    on_cpu = jax.default_backend() == "cpu"
+    assert _evaluate.kernel_compiler_options(SIM).get("xla_cpu_enable_fast_min_max", False) == on_cpu
+    clipped = dataclasses.replace(SIM, actuator=jaxsim.Actuator(u_min=0.0, u_max=2.0))
+    assert "xla_cpu_enable_fast_min_max" not in _evaluate.kernel_compiler_options(clipped)
+    plants, gains = _plants_gains(_special_lanes())
+    configs = [jaxsim.EvalConfig(sim=SIM, max_theta=50.0, features=f) for f in (False, True)]
+    fast = [jaxsim.simulate_metrics(plants, gains, c) for c in configs]
+    monkeypatch.setattr(_evaluate, "kernel_compiler_options", lambda sim: _evaluate._compiler_options())
+    _evaluate._runner.cache_clear()
+    _evaluate._COMPILED.clear()
+    ieee = [jaxsim.simulate_metrics(plants, gains, c) for c in configs]
+    assert not fast[0].finite[list(DIVERGENT + NONFINITE_GAINS)].any()
+    for f, i in zip(fast, ieee, strict=True):
+        for name in f._fields:
+            np.testing.assert_array_equal(getattr(f, name), getattr(i, name), err_msg=name)
