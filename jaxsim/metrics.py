@@ -69,26 +69,26 @@ def _common(sim: SimConfig, y_max, tail_mean, last_outside, n, dt, t63_index, th
 
 def finalize(acc, final, theta, sim: SimConfig, criteria: Criteria) -> ResponseMetrics:
     """Scan sums (simulate.Accumulators, LoopState) -> ResponseMetrics."""
-    acc = acc._replace(**{k: np.asarray(v) for k, v in acc._asdict().items()})
-    a = acc._asdict()
+    # NumPy copies of the device arrays, still as Accumulators (for its decoded fields).
+    a = acc._replace(**{k: np.asarray(v) for k, v in acc._asdict().items()})
     f = {k: np.asarray(v) for k, v in final._asdict().items()}
     n, dt = sim.n_samples, sim.dt
     m = min(criteria.tail_samples, n)
     theta = np.asarray(theta, np.float64)
     with np.errstate(invalid="ignore", over="ignore"):
-        y_max = a["y_max"].astype(np.float64)
+        y_max = a.y_max.astype(np.float64)
         overshoot, sse, settled, settling, t63 = _common(
-            sim, y_max, a["tail"].astype(np.float64) / m, a["last_outside"], n, dt,
-            a["t63_index"], theta)
+            sim, y_max, a.tail.astype(np.float64) / m, a.last_outside, n, dt,
+            a.t63_index, theta)
         nan = np.full(y_max.shape, np.nan)
         return ResponseMetrics(
             finite=f["alive"].astype(bool),
-            iae=a["abs_e"].astype(np.float64) * dt,
+            iae=a.abs_e.astype(np.float64) * dt,
             overshoot_pct=overshoot, sse_pct=sse, settling_time=settling, settled=settled,
-            crossings=acc.crossings.astype(np.int64), t63=t63,
+            crossings=a.crossings.astype(np.int64), t63=t63,
             attenuation_ratio=nan, oscillation_period=nan.copy(),
-            control_rms=np.sqrt(a["u_sq"].astype(np.float64) / n),
-            y_max=y_max, y_min=a["y_min"].astype(np.float64),
+            control_rms=np.sqrt(a.u_sq.astype(np.float64) / n),
+            y_max=y_max, y_min=a.y_min.astype(np.float64),
             y_final=f["y"].astype(np.float64),
         )
 

@@ -529,13 +529,13 @@ def test_a_setpoint_the_metrics_are_not_defined_for_is_refused(r):
 
 @pytest.fixture
 def fresh_kernels():
-    """Kernels compiled anew inside the test and again after it (the compile caches
-    are keyed by kernel settings, not by XLA options)."""
+    """Clears the compile caches (keyed by kernel settings, not by XLA options) before
+    and after the test; the test gets the function to clear them in between."""
     def clear():
         _evaluate._runner.cache_clear()
         _evaluate._COMPILED.clear()
     clear()
-    yield
+    yield clear
     clear()
 
 
@@ -551,8 +551,7 @@ def test_fast_min_max_leaves_every_metric_unchanged(monkeypatch, fresh_kernels):
     configs = [jaxsim.EvalConfig(sim=SIM, max_theta=50.0, features=f) for f in (False, True)]
     fast = [jaxsim.simulate_metrics(plants, gains, c) for c in configs]
     monkeypatch.setattr(_evaluate, "kernel_compiler_options", lambda sim: _evaluate._compiler_options())
-    _evaluate._runner.cache_clear()
-    _evaluate._COMPILED.clear()
+    fresh_kernels()
     ieee = [jaxsim.simulate_metrics(plants, gains, c) for c in configs]
     assert not fast[0].finite[list(DIVERGENT + NONFINITE_GAINS)].any()
     for f, i in zip(fast, ieee, strict=True):
